@@ -1,0 +1,191 @@
+"""MetaWorld v3 scripted experts and random rollouts, recorded with ground-truth stages and grasps.
+
+Initial configurations are randomised and reproducible: each episode slot draws its own seed from
+(base seed, kind, slot, retry), the way LeRobot's MetaWorld env seeds object placement
+(`_freeze_rand_vec = False`, `seeded_rand_vec = True`, `env.seed(s)`). So an episode never depends
+on which episodes ran before it, which is what makes `--resume` exact.
+"""
+
+from __future__ import annotations
+
+import difflib
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from stdr_data.render import CameraRenderer, check_cameras, check_size
+from stdr_data.sources.episode import Episode
+from stdr_data.stages import StageSpec, StageTracker
+from stdr_data.stages.metaworld import MetaWorldProbeReader, stage_spec
+
+PLATFORM = "metaworld"
+ROBOT_TYPE = "sawyer"
+_KIND_CODES = {"expert": 0, "random": 1}
+
+
+def v3_tasks() -> list[str]:
+    import metaworld
+
+    return sorted(metaworld.ALL_V3_ENVIRONMENTS)
+
+
+def check_task(task: str) -> str:
+    tasks = v3_tasks()
+    if task not in tasks:
+        close = difflib.get_close_matches(task, tasks, n=3)
+        hint = f" Did you mean {', '.join(close)}?" if close else ""
+        raise ValueError(f"unknown MetaWorld task {task!r}.{hint} Valid tasks: {', '.join(tasks)}")
+    return task
+
+
+def episode_seed(base_seed: int, kind: str, slot: int, retry: int = 0) -> int:
+    """A seed for one episode attempt, independent of every other attempt's."""
+    seq = np.random.SeedSequence([base_seed, _KIND_CODES[kind], slot, retry])
+    return int(seq.generate_state(1, dtype=np.uint32)[0])
+
+
+@dataclass(frozen=True)
+class MetaWorldConfig:
+    task: str
+    cameras: tuple[str, ...] = ("corner",)
+    size: int = 128
+    horizon: int | None = None  # None: the env's max_path_length (500)
+    tail: int = 10  # frames recorded after the first success
+    negative_length: int = 100  # frames per random rollout
+    max_retries: int = 20  # failed expert attempts allowed per slot before giving up
+
+    def __post_init__(self) -> None:
+        check_task(self.task)
+        check_size(self.size)
+        if not self.cameras:
+            raise ValueError("at least one camera is needed")
+        for name, value in (("tail", self.tail), ("negative_length", self.negative_length),
+                            ("max_retries", self.max_retries)):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+
+
+class ExpertFailed(RuntimeError):
+    pass
+
+
+class MetaWorldSource:
+    """One MetaWorld task: a single env + renderer, reused for every episode. Close it when done."""
+
+    def __init__(self, config: MetaWorldConfig) -> None:
+        import gymnasium as gym
+        import metaworld  # noqa: F401  (registers Meta-World/* envs)
+        from metaworld.policies import ENV_POLICY_MAP
+
+        self.config = config
+        self.spec: StageSpec = stage_spec(config.task)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # MetaWorld's obs-space warnings on every reset
+            self._gym_env = gym.make("Meta-World/MT1", env_name=config.task, seed=0)
+            self._gym_env.reset(seed=0)  # sets an MT1 task (goal observable), then we seed per episode
+        env = self._gym_env.unwrapped
+        env._freeze_rand_vec = False
+        env.seeded_rand_vec = True
+        self.env = env
+        check_cameras(env.model, list(config.cameras), f"MetaWorld {config.task}")
+        self.horizon = config.horizon or int(env.max_path_length)
+        if not 1 <= self.horizon <= env.max_path_length:
+            raise ValueError(f"horizon must be in [1, {env.max_path_length}], got {self.horizon}")
+        self.fps = int(round(1.0 / env.dt))
+        self._expert = ENV_POLICY_MAP[config.task]()
+        self._probes = MetaWorldProbeReader(env, config.task)
+        self.renderer = CameraRenderer(env.model, list(config.cameras), config.size, config.size)
+
+    # -- description --------------------------------------------------------------------------
+    @property
+    def state_dim(self) -> int:
+        return int(self.env.observation_space.shape[0])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.env.action_space.shape[0])
+
+    # -- episodes -----------------------------------------------------------------------------
+    def _reset(self, seed: int) -> np.ndarray:
+        self.env.seed(seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            obs, _ = self.env.reset()
+        # MetaWorld's reset_model leaves derived quantities (site/body positions) stale until the next
+        # step: recompute them so frame 0's image and privileged state match the reset state.
+        mujoco.mj_forward(self.env.model, self.env.data)
+        return obs
+
+    def rollout(self, kind: str, seed: int, render: bool = True) -> Episode:
+        """Record one episode. Experts stop `tail` frames after the first success or at the horizon;
+        random rollouts run `negative_length` frames."""
+        cfg = self.config
+        obs = self._reset(seed)
+        if kind == "expert":
+            policy: Callable[[np.ndarray], np.ndarray] = self._expert.get_action
+            max_frames, stop_after_success = self.horizon, True
+        elif kind == "random":
+            rng = np.random.default_rng(seed)
+            low, high = self.env.action_space.low, self.env.action_space.high
+
+            def policy(_obs: np.ndarray) -> np.ndarray:
+                return rng.uniform(low, high)
+
+            max_frames, stop_after_success = min(cfg.negative_length, self.horizon), False
+        else:
+            raise ValueError(f"unknown episode kind {kind!r}")
+
+        ep = Episode(kind=kind, seed=seed, task=self.spec.instruction,
+                     images={cam: [] for cam in cfg.cameras})
+        tracker = StageTracker(self.spec)
+        probe = self._probes.read()
+        stage = tracker.reset(probe)
+        first_success: int | None = None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the experts warn when their gains saturate the action
+            for t in range(max_frames):
+                if render:
+                    for cam, img in self.renderer.render(self.env.data).items():
+                        ep.images[cam].append(img)
+                action = np.clip(np.asarray(policy(obs), dtype=np.float32), -1.0, 1.0)
+                next_obs, reward, _, _, info = self.env.step(action)
+                ep.state.append(np.asarray(obs, dtype=np.float32))
+                ep.action.append(action)
+                ep.reward.append(float(reward))
+                ep.success.append(bool(info["success"]))
+                ep.truth_stage.append(stage)
+                ep.truth_grasp.append(probe.grasp)
+                probe = self._probes.read()
+                stage = tracker.update(probe)
+                obs = next_obs
+                if first_success is None and info["success"]:
+                    first_success = t
+                if stop_after_success and first_success is not None and t >= first_success + cfg.tail:
+                    break
+        return ep
+
+    def expert_episode(self, base_seed: int, slot: int) -> Episode:
+        """A successful expert episode for `slot`; failed attempts are retried with the next seed."""
+        for retry in range(self.config.max_retries + 1):
+            ep = self.rollout("expert", episode_seed(base_seed, "expert", slot, retry))
+            if ep.succeeded:
+                ep.retries = retry
+                return ep
+        raise ExpertFailed(f"{self.config.task}: the scripted expert failed {self.config.max_retries + 1} "
+                           f"times in a row for episode slot {slot}")
+
+    def random_episode(self, base_seed: int, slot: int) -> Episode:
+        return self.rollout("random", episode_seed(base_seed, "random", slot))
+
+    def close(self) -> None:
+        self.renderer.close()
+        self._gym_env.close()
+
+    def __enter__(self) -> MetaWorldSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
