@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -48,3 +50,27 @@ class Episode:
                 "task": self.task,
             }
             yield frame
+
+    # -- journal (the staging copy a resumed conversion replays) ---------------------------------
+    def save(self, path: Path) -> None:
+        """Write the episode to `path` (.npz, uncompressed: fast) atomically."""
+        arrays = {f"image/{cam}": np.stack(imgs) for cam, imgs in self.images.items()}
+        arrays |= {
+            "state": np.stack(self.state), "action": np.stack(self.action),
+            "reward": np.asarray(self.reward, dtype=np.float32), "success": np.asarray(self.success, dtype=bool),
+            "truth_stage": np.asarray(self.truth_stage, dtype=np.int64),
+            "truth_grasp": np.asarray(self.truth_grasp, dtype=bool),
+        }
+        tmp = path.with_name(f".{path.name}.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path, *, kind: str, seed: int, task: str, retries: int = 0) -> Episode:
+        with np.load(path) as z:
+            images = {k.removeprefix("image/"): list(z[k]) for k in z.files if k.startswith("image/")}
+            return cls(kind=kind, seed=seed, task=task, images=images, state=list(z["state"]),
+                       action=list(z["action"]), reward=z["reward"].tolist(), success=z["success"].tolist(),
+                       truth_stage=z["truth_stage"].tolist(), truth_grasp=z["truth_grasp"].tolist(),
+                       retries=retries)

@@ -1,0 +1,122 @@
+"""Simulator experts -> LeRobot dataset with truth labels: the episode plan, progress, and metadata."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from stdr_data import contract as C
+from stdr_data.episode_columns import write_episode_columns
+from stdr_data.segments import Segment, labels_to_segments, sarm_columns, segments_to_labels, temporal_proportions
+from stdr_data.sources.metaworld import PLATFORM, ROBOT_TYPE, MetaWorldConfig, MetaWorldSource
+from stdr_data.writer import AppenderProcess, StagedDatasetWriter, write_json_atomic
+
+
+def episode_plan(episodes: int, negatives: int) -> list[tuple[str, str, int]]:
+    """(shard name, kind, slot) for every episode, in dataset order: experts first, then negatives."""
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    if negatives < 0:
+        raise ValueError(f"--negatives must be >= 0, got {negatives}")
+    return [(f"expert_{i:04d}", "expert", i) for i in range(episodes)] + [
+        (f"random_{i:04d}", "random", i) for i in range(negatives)
+    ]
+
+
+def _finish(spec, fps: float, source_meta: dict):
+    """Episode columns and dataset metadata, written once every shard is aggregated."""
+
+    def finish(root: Path, records: dict[str, dict]) -> None:
+        labels = [segments_to_labels([Segment(*s) for s in r["segments"]], r["length"]) for r in records.values()]
+        columns: dict[str, dict[int, object]] = {}
+        for i, (rec, lab) in enumerate(zip(records.values(), labels, strict=True)):
+            sarm = sarm_columns(lab, list(spec.names), fps)
+            for prefix in ("", C.SPARSE_PREFIX, C.TRUTH_PREFIX):  # legacy SARM, SARM sparse, truth
+                for suffix, value in sarm.items():
+                    columns.setdefault(f"{prefix}{suffix}", {})[i] = value
+            columns.setdefault(C.EPISODE_KIND, {})[i] = rec["kind"]
+            columns.setdefault(C.EPISODE_SEED, {})[i] = int(rec["seed"])
+            columns.setdefault(C.EPISODE_RETRIES, {})[i] = int(rec["retries"])
+            columns.setdefault(C.EPISODE_SUCCESS, {})[i] = bool(rec["success"])
+            columns.setdefault(C.EPISODE_ANNOTATOR, {})[i] = "truth"
+        write_episode_columns(root, columns)
+
+        experts = [lab for rec, lab in zip(records.values(), labels, strict=True) if rec["kind"] == "expert"]
+        proportions = temporal_proportions(experts, list(spec.names))
+        write_json_atomic(root / "meta" / C.SARM_PROPORTIONS_FILE, proportions)
+        expert_recs = [r for r in records.values() if r["kind"] == "expert"]
+        attempts = sum(r["retries"] + 1 for r in expert_recs)
+        write_json_atomic(root / "meta" / C.STDR_META_FILE, {
+            **source_meta,
+            **spec.to_json(),
+            "active_labels": {"annotator": "truth"},
+            "temporal_proportions": proportions,
+            "expert_attempts": attempts,
+            "expert_retries": attempts - len(expert_recs),
+            "expert_success_rate": len(expert_recs) / attempts if attempts else None,
+            "rollout_seconds": sum(r.get("rollout_seconds", 0.0) for r in records.values()),
+        })
+
+    return finish
+
+
+def convert_metaworld(config: MetaWorldConfig, out: Path, *, episodes: int = 30, negatives: int = 5,
+                      seed: int = 0, resume: bool = False, overwrite: bool = False,
+                      vcodec: str | None = None, progress: bool = True, background_writer: bool = True) -> Path:
+    """Record `episodes` successful expert demos and `negatives` random rollouts into a dataset at `out`.
+
+    With `background_writer`, LeRobot writes each episode in a background process while the next one
+    is simulated and rendered, so its per-episode encoding and statistics overlap with rendering.
+    """
+    plan = episode_plan(episodes, negatives)
+    settings = {"platform": PLATFORM, **asdict(config), "episodes": episodes, "negatives": negatives,
+                "seed": seed, "vcodec": vcodec}
+    settings["cameras"] = list(config.cameras)
+    with MetaWorldSource(config) as source:  # validates the cameras before anything is written
+        writer = StagedDatasetWriter(out, settings, resume=resume, overwrite=overwrite)
+        if writer.already_complete:
+            print(f"{writer.out} is already complete with these settings; nothing to do.")
+            return writer.out
+        source_meta = {"platform": PLATFORM, "robot_type": ROBOT_TYPE, "cameras": list(config.cameras),
+                       "image_size": [config.size, config.size], "fps": source.fps}
+        appender = {
+            "root": writer.dataset_dir, "repo_id": f"stdr/{PLATFORM}-{config.task}", "fps": source.fps,
+            "features": C.frame_features(list(config.cameras), config.size, config.size,
+                                         source.state_dim, source.action_dim),
+            "robot_type": ROBOT_TYPE, "vcodec": vcodec,
+        }
+        with AppenderProcess(appender, background=background_writer) as dataset:
+            _record_episodes(source, writer, dataset, plan, seed, progress)
+            dataset.finalize()
+    return writer.publish([p[0] for p in plan], finish=_finish(source.spec, source.fps, source_meta))
+
+
+def _record_episodes(source: MetaWorldSource, writer: StagedDatasetWriter, dataset: AppenderProcess,
+                     plan: list[tuple[str, str, int]], seed: int, progress: bool) -> None:
+    """Append every planned episode in order: journaled ones are replayed, the others simulated."""
+    done = writer.completed()
+    retries = sum(r["retries"] for r in done.values())
+    task = source.spec.instruction
+    bar = tqdm(plan, desc=source.config.task, unit="ep", disable=not progress)
+    for name, kind, slot in bar:
+        if name in done:
+            rec = done[name]
+            dataset.append(writer.journal_dir / f"{name}.npz", kind, rec["seed"], task)
+            continue
+        t0 = time.perf_counter()
+        ep = source.expert_episode(seed, slot) if kind == "expert" else source.random_episode(seed, slot)
+        retries += ep.retries
+        record = {
+            "kind": kind, "slot": slot, "seed": ep.seed, "retries": ep.retries, "success": ep.succeeded,
+            "length": len(ep),
+            "segments": [[s.stage, s.start, s.end] for s in labels_to_segments(np.array(ep.truth_stage))],
+            "grasp_frames": int(np.sum(ep.truth_grasp)),
+            "rollout_seconds": time.perf_counter() - t0,
+        }
+        dataset.append(writer.journal(name, ep, record), kind, ep.seed, task)
+        bar.set_postfix(retries=retries, frames=len(ep))
+    bar.close()
