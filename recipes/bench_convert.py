@@ -84,7 +84,8 @@ def main() -> None:
     if args.inline:
         rows.append(("inline", *conversion(args, background=False)))
     bare_spf = rows[0][2] / rows[0][1]
-    print(f"\n{args.task}, {args.episodes} expert episodes, {args.camera} {args.size}x{args.size}, {os.cpu_count()} CPUs")
+    print(f"\n{args.task}, {args.episodes} expert episodes, {args.camera} {args.size}x{args.size}, "
+          f"{os.cpu_count()} CPUs")
     print(f"{'variant':10s} {'frames':>7s} {'seconds':>8s} {'frames/s':>9s} {'x bare':>7s}")
     for name, frames, seconds in rows:
         print(f"{name:10s} {frames:7d} {seconds:8.2f} {frames / seconds:9.1f} {seconds / frames / bare_spf:7.2f}")

@@ -9,6 +9,8 @@ table upside down, so their images are turned by 180 degrees (as LeRobot's MetaW
 
 from __future__ import annotations
 
+import contextlib
+
 import mujoco  # the GL backend (EGL unless MUJOCO_GL says otherwise) is chosen in stdr_data/__init__
 import numpy as np
 
@@ -48,11 +50,18 @@ class CameraRenderer:
         model.vis.global_.offwidth = width
         model.vis.global_.offheight = height
         model.vis.quality.offsamples = 0
-        self._renderer = mujoco.Renderer(model, height=height, width=width)
+        self._renderer = None
+        try:
+            self._renderer = mujoco.Renderer(model, height=height, width=width)
+        except mujoco.FatalError as e:
+            raise RuntimeError(
+                f"MuJoCo could not create an offscreen GL context ({e}). MuJoCo picks its GL backend when "
+                "first imported: on a headless machine set MUJOCO_GL=egl in the environment, or import "
+                "stdr_data before mujoco/metaworld so it can choose EGL for you."
+            ) from e
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
 
     def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """One upright HxWx3 uint8 image per camera (fresh arrays, safe to keep)."""
@@ -76,7 +85,5 @@ class CameraRenderer:
 
     def __del__(self) -> None:
         # Best effort only; explicit close() is the contract.
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:
-            pass

@@ -114,10 +114,12 @@ class MetaWorldSource:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             obs, _ = self.env.reset()
-        # MetaWorld's reset_model leaves derived quantities (site/body positions) stale until the next
-        # step: recompute them so frame 0's image and privileged state match the reset state.
+        # MetaWorld's reset leaves derived quantities (site/body positions, hence the observation) stale
+        # until the next step: recompute them so frame 0's image, state and truth match the reset state.
         mujoco.mj_forward(self.env.model, self.env.data)
-        return obs
+        obs = self.env._get_obs()
+        obs[18:36] = obs[:18]  # no previous frame at reset (as MetaWorld's reset does)
+        return obs.astype(np.float64)
 
     def rollout(self, kind: str, seed: int, render: bool = True) -> Episode:
         """Record one episode. Experts stop `tail` frames after the first success or at the horizon;

@@ -11,14 +11,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
-
-P = TypeVar("P")  # a platform's privileged-state snapshot ("probe")
+from typing import Any
 
 
 @dataclass(frozen=True)
-class StageSpec(Generic[P]):
-    """Stages of one task.
+class StageSpec[P]:
+    """Stages of one task; P is the platform's privileged-state snapshot (a "probe").
 
     `entries[k-1](probe, start)` says whether stage k may begin, given the current probe and the
     probe at episode start. `grasp_stage` is the stage the grasp gate guards: stages after it are
@@ -56,7 +54,7 @@ class StageSpec(Generic[P]):
         }
 
 
-class StageTracker(Generic[P]):
+class StageTracker[P]:
     """Monotone online labelling: advance while the next stage's entry condition holds."""
 
     def __init__(self, spec: StageSpec[P]) -> None:

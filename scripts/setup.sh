@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# Set up a fresh machine for stdr: a Python 3.12 virtual environment in .venv with the package
+# installed, and FFmpeg's shared libraries (torchcodec decodes LeRobot's videos with them).
+# Re-running is a no-op when nothing changed (the install is stamped with pyproject.toml's hash).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+VENV=.venv
+STAMP=$VENV/.stdr-installed
+EXTRAS=${STDR_EXTRAS:-dev}
+
+find_python312() {
+  local candidates=(python3.12)
+  if command -v pyenv >/dev/null 2>&1; then
+    candidates+=("$(pyenv root)"/versions/3.12*/bin/python3.12)
+  fi
+  candidates+=(/usr/bin/python3.12 /usr/local/bin/python3.12 "$HOME"/.pyenv/versions/3.12*/bin/python3.12)
+  for py in "${candidates[@]}"; do
+    if "$py" -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1; then
+      echo "$py"; return 0
+    fi
+  done
+  return 1
+}
+
+ensure_ffmpeg() {
+  if ldconfig -p 2>/dev/null | grep -q 'libavcodec\.so'; then return 0; fi
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing FFmpeg's shared libraries (apt-get install -y ffmpeg)"
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg >/dev/null \
+      || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg >/dev/null; }
+  else
+    echo "setup: error: FFmpeg's shared libraries (libavcodec) are missing; torchcodec needs them to decode" >&2
+    echo "       LeRobot videos. Install them as root: sudo apt-get install -y ffmpeg" >&2
+    exit 1
+  fi
+}
+
+ensure_ffmpeg
+
+want="$(sha256sum pyproject.toml | cut -d' ' -f1) extras=$EXTRAS"
+if [ -x "$VENV/bin/python" ] && [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ]; then
+  exit 0  # already set up
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  PY=$(find_python312) || {
+    echo "setup: error: Python 3.12 not found (tried python3.12 on PATH and pyenv's versions)." >&2
+    echo "       Install it (e.g. 'pyenv install 3.12') and re-run." >&2
+    exit 1
+  }
+  echo "setup: creating $VENV with $PY"
+  "$PY" -m venv "$VENV"
+fi
+echo "setup: installing stdr[$EXTRAS] into $VENV (first time: a few minutes, ~6 GB with torch)"
+"$VENV/bin/python" -m pip install -q --upgrade pip
+"$VENV/bin/python" -m pip install -q -e ".[$EXTRAS]"
+echo "$want" > "$STAMP"
+echo "setup: done"

@@ -1,0 +1,41 @@
+"""`stdr-viz`: look at datasets, stage labels and (later) reward curves.
+
+    stdr-viz stages DATASET [--episode N] [--save out.rrd]   # without --save: spawns the Rerun viewer
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stdr-viz", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    stages = sub.add_parser("stages", help="camera frames beside the stage timelines of one episode")
+    stages.add_argument("dataset", type=Path)
+    stages.add_argument("--episode", type=int, default=0)
+    stages.add_argument("--save", type=Path, default=None, help="write an .rrd file instead of spawning a viewer")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "stages":
+            from viz.stages import log_stages
+
+            path = log_stages(args.dataset, args.episode, save=args.save, spawn=args.save is None)
+            if path is not None:
+                print(f"wrote {path} (open it with: rerun {path})")
+            return 0
+    except (ValueError, FileNotFoundError) as e:
+        print(f"stdr-viz: error: {e}", file=sys.stderr)
+        return 2
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
