@@ -164,8 +164,13 @@ _APPENDER: LeRobotAppender | None = None
 
 
 def _worker_init(kwargs: dict) -> None:
-    """Runs in the writer process: one thread for torch/OpenMP, so the renderer keeps its core."""
+    """Runs in the writer process: one thread for torch/OpenMP, so the renderer keeps its core.
+    Ctrl-C in a terminal reaches the whole process group: the parent handles it and stops this
+    worker cleanly, so the worker itself ignores it."""
     global _APPENDER
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     import torch

@@ -87,16 +87,18 @@ def test_overwrite_replaces_only_when_done(tmp_path):
 
 
 def test_ctrl_c_on_the_cli_keeps_finished_episodes(tmp_path):
-    """A real SIGINT to `stdr-data convert`: exit 130, no dataset, and --resume completes it."""
+    """Ctrl-C as a terminal sends it (SIGINT to the whole process group, background writer included):
+    exit 130, no dataset at the output path, and --resume completes it."""
     out = tmp_path / "ds"
     args = [sys.executable, "-m", "stdr_data.cli", "convert", "metaworld", "--task", TASK, "--episodes", "4",
             "--negatives", "0", "--size", "32", "--out", str(out), "--no-progress"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     journal = _staging(out) / "episodes"
     deadline = time.time() + 120
     while time.time() < deadline and not list(journal.glob("expert_0001.json")):
         time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "--resume" in err and not out.exists()
