@@ -1,7 +1,9 @@
-"""`stdr-data`: make, inspect and (later) annotate STDR datasets.
+"""`stdr-data`: make, inspect and annotate STDR datasets.
 
     stdr-data convert metaworld --task drawer-open-v3 --episodes 30 --negatives 5 --out DIR
     stdr-data info DIR
+    stdr-data annotate DIR --annotator {vlm,oracle,changepoint} [--vlm-url URL --model NAME]
+    stdr-data annotate-eval DIR [DIR ...] [--annotation NAME] [--out report.json]
 """
 
 from __future__ import annotations
@@ -75,18 +77,74 @@ def _run_info(args) -> int:
     return 0
 
 
+def _add_annotate(sub) -> None:
+    ann = sub.add_parser("annotate", help="write stage labels (stage_index + SARM episode columns)",
+                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ann.add_argument("dataset", type=Path)
+    ann.add_argument("--annotator", choices=["vlm", "oracle", "changepoint"], required=True)
+    ann.add_argument("--name", default=None, help="name the annotation is kept under (default: the annotator's)")
+    ann.add_argument("--camera", default=None, help="camera the annotator looks at (default: the first)")
+    ann.add_argument("--k", type=int, default=None,
+                     help="number of stages (vlm: skip the robust choice; changepoint: default from the task)")
+    vlm = ann.add_argument_group("vlm")
+    vlm.add_argument("--backend", choices=["http", "transformers"], default="http")
+    vlm.add_argument("--vlm-url", default="http://127.0.0.1:8000/v1", help="OpenAI-compatible server")
+    vlm.add_argument("--model", default="Qwen/Qwen3-VL-8B-Instruct")
+    vlm.add_argument("--api-key-env", default="OPENAI_API_KEY", help="environment variable holding the API key")
+    vlm.add_argument("--frames", type=int, default=16, help="frames sampled per episode")
+    vlm.add_argument("--reference", type=int, default=10, help="reference demos used to choose K")
+    vlm.add_argument("--max-tries", type=int, default=4)
+    vlm.add_argument("--concurrency", type=int, default=4, help="requests in flight")
+    vlm.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
+    vlm.add_argument("--retries", type=int, default=3, help="transport retries per request")
+    vlm.add_argument("--backoff", type=float, default=1.0, help="first retry delay in seconds (doubles each time)")
+    vlm.add_argument("--cache-dir", type=Path, default=None, help="response cache (default ~/.cache/stdr/vlm)")
+    vlm.add_argument("--device", default="auto", help="transformers backend device")
+    cp = ann.add_argument_group("changepoint")
+    cp.add_argument("--encoder", default="efficientnet-lite0")
+    cp.add_argument("--max-frames", type=int, default=64, help="frames embedded per episode")
+
+    ev = sub.add_parser("annotate-eval", help="score stage labels against simulator truth")
+    ev.add_argument("datasets", type=Path, nargs="+")
+    ev.add_argument("--annotation", default=None, help="a named annotation (default: the active labels)")
+    ev.add_argument("--out", type=Path, default=None, help="also save the report as JSON")
+
+
+def _run_annotate(args) -> int:
+    from stdr_data.annotate.run import annotate_dataset
+
+    report = annotate_dataset(args)
+    print(json.dumps({k: v for k, v in report.items() if k != "episodes"}, indent=2))
+    return 0
+
+
+def _run_annotate_eval(args) -> int:
+    from stdr_data.annotate.evaluate import evaluate, format_report
+
+    report = evaluate(args.datasets, args.annotation)
+    print(format_report(report))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=2))
+        print(f"saved {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stdr-data", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     _add_convert(sub)
     _add_info(sub)
+    _add_annotate(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from stdr_data.annotate.backends import BackendUnavailable
+    from stdr_data.annotate.vlm import AnnotationFailed
     from stdr_data.sources.metaworld import ExpertFailed
 
     try:
@@ -94,10 +152,17 @@ def main(argv: list[str] | None = None) -> int:
             return _run_convert_metaworld(args)
         if args.command == "info":
             return _run_info(args)
+        if args.command == "annotate":
+            return _run_annotate(args)
+        if args.command == "annotate-eval":
+            return _run_annotate_eval(args)
     except KeyboardInterrupt:
         print("\ninterrupted: finished episodes are kept; rerun the same command with --resume to continue",
               file=sys.stderr)
         return 130
+    except (BackendUnavailable, AnnotationFailed) as e:
+        print(f"stdr-data: error: {e}; no labels were written (answers so far are cached)", file=sys.stderr)
+        return 1
     except ExpertFailed as e:
         print(f"stdr-data: error: {e}; finished episodes are kept (--resume continues)", file=sys.stderr)
         return 1

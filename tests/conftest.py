@@ -31,3 +31,13 @@ def button_dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("mw") / "button"
     cfg = MetaWorldConfig("button-press-v3", size=SIZE, negative_length=20)
     return convert_metaworld(cfg, out, episodes=2, negatives=1, seed=0, progress=False, background_writer=False)
+
+
+@pytest.fixture()
+def button_copy(button_dataset, tmp_path) -> Path:
+    """A private copy of the button-press dataset that a test may annotate in place."""
+    import shutil
+
+    dst = tmp_path / "button"
+    shutil.copytree(button_dataset, dst)
+    return dst
