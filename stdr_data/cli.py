@@ -46,6 +46,26 @@ def _add_convert(sub) -> None:
     group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
     mw.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    vid = sources.add_parser("video", help="a folder of video clips, one episode each",
+                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    vid.add_argument("--videos", type=Path, required=True, help="folder of .mp4/.webm clips")
+    which = vid.add_mutually_exclusive_group(required=True)
+    which.add_argument("--index", type=Path, help='JSON list of {"file", "instruction"} (e.g. DROID index.json)')
+    which.add_argument("--task", help="one instruction for every clip")
+    vid.add_argument("--out", type=Path, required=True)
+    vid.add_argument("--camera", default="camera", help="camera name in the dataset")
+    vid.add_argument("--size", type=int, default=None, help="resize + centre-crop to size x size (default: native)")
+    vid.add_argument("--kind", default="expert", help="episode kind of every clip: expert, random or failure")
+    vid.add_argument("--min-frames", type=int, default=2, help="shorter clips are an error")
+    vid.add_argument("--vcodec", default=None)
+    vid.add_argument("--overwrite", action="store_true")
+
+    lr = sources.add_parser("lerobot", help="copy a local LeRobot dataset (v3.0; v2.1 is converted)")
+    lr.add_argument("src", type=Path)
+    lr.add_argument("--out", type=Path, required=True)
+    lr.add_argument("--kind", default="expert", help="episode kind where the dataset records none")
+    lr.add_argument("--overwrite", action="store_true")
+
 
 def _run_convert_metaworld(args) -> int:
     from stdr_data.convert import convert_metaworld
@@ -59,6 +79,23 @@ def _run_convert_metaworld(args) -> int:
     out = convert_metaworld(config, args.out, episodes=args.episodes, negatives=args.negatives, seed=args.seed,
                             resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
                             progress=not args.no_progress, background_writer=not args.inline_writer)
+    print(format_summary(dataset_summary(out)))
+    return 0
+
+
+def _run_convert_other(args) -> int:
+    from stdr_data.info import dataset_summary, format_summary
+
+    if args.source == "video":
+        from stdr_data.sources.video import convert_videos
+
+        out = convert_videos(args.videos, args.out, index=args.index, task=args.task, camera=args.camera,
+                             size=args.size, kind=args.kind, min_frames=args.min_frames,
+                             overwrite=args.overwrite, vcodec=args.vcodec)
+    else:
+        from stdr_data.sources.lerobot import copy_lerobot
+
+        out = copy_lerobot(args.src, args.out, kind=args.kind, overwrite=args.overwrite)
     print(format_summary(dataset_summary(out)))
     return 0
 
@@ -150,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "convert" and args.source == "metaworld":
             return _run_convert_metaworld(args)
+        if args.command == "convert":
+            return _run_convert_other(args)
         if args.command == "info":
             return _run_info(args)
         if args.command == "annotate":

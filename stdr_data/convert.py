@@ -92,7 +92,12 @@ def convert_metaworld(config: MetaWorldConfig, out: Path, *, episodes: int = 30,
         with AppenderProcess(appender, background=background_writer) as dataset:
             _record_episodes(source, writer, dataset, plan, seed, progress)
             dataset.finalize()
-    return writer.publish([p[0] for p in plan], finish=_finish(source.spec, source.fps, source_meta))
+    records = writer.completed()
+    missing = [name for name, _, _ in plan if name not in records]
+    if missing:
+        raise RuntimeError(f"cannot publish {writer.out}: episodes not recorded: {missing[:10]}")
+    return writer.publish({name: records[name] for name, _, _ in plan},
+                          finish=_finish(source.spec, source.fps, source_meta))
 
 
 def _record_episodes(source: MetaWorldSource, writer: StagedDatasetWriter, dataset: AppenderProcess,

@@ -72,7 +72,8 @@ def format_summary(s: dict[str, Any]) -> str:
     cams = ", ".join(f"{c} ({h}x{w})" for c, (h, w) in s["cameras"].items()) or "none"
     lines = [f"dataset   {s['root']}"]
     if s["task"]:
-        lines.append(f"task      {s['task']} - \"{s['instruction']}\" ({s['platform']}, {s['robot_type']})")
+        said = f' - "{s["instruction"]}"' if s["instruction"] else ""
+        lines.append(f"task      {s['task']}{said} ({s['platform']}, {s['robot_type']})")
     lines += [
         f"episodes  {s['episodes']} ({kinds})",
         f"frames    {s['frames']} at {s['fps']} fps",

@@ -58,7 +58,9 @@ class OutputExistsError(FileExistsError):
 class StagedDatasetWriter:
     """Owns the staging area of one conversion: the plan, the episode journal, the atomic publish."""
 
-    def __init__(self, out: Path, plan: dict, *, resume: bool = False, overwrite: bool = False) -> None:
+    def __init__(self, out: Path, plan: dict, *, resume: bool = False, overwrite: bool = False,
+                 resumable: bool = True) -> None:
+        """`resumable=False`: the conversion keeps no journal, so a stale staging area is just removed."""
         if resume and overwrite:
             raise ValueError("--resume and --overwrite exclude each other")
         self.out = Path(out).resolve()
@@ -84,7 +86,7 @@ class StagedDatasetWriter:
                                         f"({'; '.join(diff)}); use --overwrite to replace it")
             self.already_complete = True
             return
-        elif self.staging.exists() and not overwrite:
+        elif self.staging.exists() and not overwrite and resumable:
             raise OutputExistsError(f"an interrupted conversion is staged at {self.staging}: pass --resume to "
                                     "continue it or --overwrite to start over")
         elif self.out.exists() and any(self.out.iterdir()) and not overwrite:
@@ -113,14 +115,10 @@ class StagedDatasetWriter:
         return path
 
     # -- publishing ---------------------------------------------------------------------------
-    def publish(self, order: list[str], finish: Callable[[Path, dict[str, dict]], None]) -> Path:
+    def publish(self, records: dict[str, dict], finish: Callable[[Path, dict[str, dict]], None]) -> Path:
         """Let `finish(dataset_dir, records)` add episode columns and metadata to the finalized
         dataset, then move it to the output path atomically and drop the staging area."""
-        records = self.completed()
-        missing = [n for n in order if n not in records]
-        if missing:
-            raise RuntimeError(f"cannot publish {self.out}: episodes not written yet: {missing[:10]}")
-        finish(self.dataset_dir, {n: records[n] for n in order})
+        finish(self.dataset_dir, records)
         meta = self.dataset_dir / "meta" / C.STDR_META_FILE
         stdr_meta = read_json(meta) if meta.exists() else {}
         write_json_atomic(meta, {**stdr_meta, "plan": self.plan})

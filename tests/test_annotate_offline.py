@@ -89,3 +89,13 @@ def test_oracle_needs_truth(tmp_path, button_copy, capsys):
 def test_eval_without_labels_is_a_clear_error(button_copy, capsys):
     assert cli_main(["annotate-eval", str(button_copy)]) == 2
     assert "no active labels" in capsys.readouterr().err
+
+
+def test_a_dataset_without_images_is_a_clear_error(button_copy, tmp_path, capsys):
+    from lerobot.datasets.dataset_tools import remove_feature
+
+    blind = tmp_path / "blind"
+    remove_feature(LeRobotDataset("x", root=button_copy), C.image_key("corner"), output_dir=blind, repo_id="x")
+    shutil.copy(button_copy / "meta" / C.STDR_META_FILE, blind / "meta" / C.STDR_META_FILE)
+    assert cli_main(["annotate", str(blind), "--annotator", "changepoint"]) == 2
+    assert "has no images to annotate" in capsys.readouterr().err

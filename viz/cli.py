@@ -1,6 +1,7 @@
 """`stdr-viz`: look at datasets, stage labels and (later) reward curves.
 
     stdr-viz stages DATASET [--episode N] [--save out.rrd]   # without --save: spawns the Rerun viewer
+    stdr-viz stages DATASET --episode N --png sheet.png      # static contact sheet, no viewer needed
 """
 
 from __future__ import annotations
@@ -18,12 +19,19 @@ def build_parser() -> argparse.ArgumentParser:
     stages.add_argument("dataset", type=Path)
     stages.add_argument("--episode", type=int, default=0)
     stages.add_argument("--save", type=Path, default=None, help="write an .rrd file instead of spawning a viewer")
+    stages.add_argument("--png", type=Path, default=None, help="write a contact sheet (frames + stage colour bars)")
+    stages.add_argument("--camera", default=None, help="camera for the contact sheet (default: the first)")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.command == "stages" and args.png is not None:
+            from viz.stages import contact_sheet
+
+            print(f"wrote {contact_sheet(args.dataset, args.episode, args.png, camera=args.camera)}")
+            return 0
         if args.command == "stages":
             from viz.stages import log_stages
 

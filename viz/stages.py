@@ -3,6 +3,7 @@ active labels when an annotator wrote them), with the stage names as a text pane
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -65,3 +66,53 @@ def log_stages(root: Path, episode: int = 0, save: Path | None = None, spawn: bo
             rr.log(f"stage/{key}", rr.Scalars(float(item[key])))
     rr.disconnect()  # flushes and closes the file sink / viewer connection
     return save
+
+
+def contact_sheet(root: Path, episode: int, out: Path, frames: int = 8, camera: str | None = None) -> Path:
+    """A static PNG: evenly spaced frames of one episode above one colour bar per label source
+    (simulator truth, active annotation), for when no viewer is at hand."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stdr_data.annotate.apply import named_labels
+    from stdr_data.annotate.frames import DatasetFrames
+
+    root = Path(root)
+    src = DatasetFrames(root, camera)
+    if episode not in src._length:
+        raise ValueError(f"{root}: no episode {episode} (the dataset has {len(src._length)})")
+    n = src.length(episode)
+    idx = np.unique(np.linspace(0, n - 1, min(frames, n)).round().astype(int)).tolist()
+    images = src.fetch(episode, idx)
+    bars = {}
+    for name, label in (("truth", "truth"), (None, "annotation")):
+        with contextlib.suppress(ValueError):
+            bars[label] = named_labels(root, name)[episode]
+    meta_path = root / "meta" / C.STDR_META_FILE
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    k = max([int(b.max()) + 1 for b in bars.values()] + [len(meta.get("stage_names", [])), 1])
+    cmap = plt.get_cmap("tab10", max(k, 2))
+
+    fig = plt.figure(figsize=(1.6 * len(images), 2.2 + 0.35 * len(bars)))
+    grid = fig.add_gridspec(1 + len(bars), len(images), height_ratios=[4] + [0.5] * len(bars), hspace=0.25)
+    for j, (t, img) in enumerate(zip(idx, images, strict=True)):
+        ax = fig.add_subplot(grid[0, j])
+        ax.imshow(img)
+        ax.set_title(f"frame {t}", fontsize=8)
+        ax.axis("off")
+    for i, (label, values) in enumerate(bars.items(), start=1):
+        ax = fig.add_subplot(grid[i, :])
+        ax.imshow(values[None, :], aspect="auto", cmap=cmap, vmin=-0.5, vmax=cmap.N - 0.5, interpolation="nearest")
+        ax.set_yticks([0], [label], fontsize=8)
+        ax.set_xticks([])
+    names = meta.get("stage_names") or [f"stage {s}" for s in range(k)]
+    handles = [plt.Rectangle((0, 0), 1, 1, color=cmap(s)) for s in range(len(names))]
+    fig.legend(handles, names, loc="lower center", ncol=len(names), fontsize=8, frameon=False)
+    fig.suptitle(f"{meta.get('task', root.name)} - episode {episode}", fontsize=10)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return out
