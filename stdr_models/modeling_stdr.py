@@ -1,0 +1,262 @@
+"""The STDR reward model (paper §III-C/D) as a LeRobot `PreTrainedRewardModel`.
+
+Parts, all on frozen per-frame encoder features (each frame is encoded once):
+- stage discriminator: LSTM over the last L frame features -> K logits;
+- VAE OOD gate over the same window: reconstruction error above delta resets the stage to 0;
+- grasp gate: MLP on the current frame -> P(stable grasp); the stage may not pass the grasp stage
+  without it;
+- progress estimator: trainable layers FiLM-modulated by a learned stage embedding e_k, a fusion
+  MLP, sigmoid -> p_reg in [0, 1];
+- fusion: per-stage database of window-averaged fused features h with their progress; the
+  Mahalanobis distance d of the current h to the stage's expert features gives
+  g = sigmoid(-kappa d), p = g p_reg + (1 - g) p_near, and p = 0 when d > eta.
+Reward: 1.0 on success, else k/K + p/K, always finite and in [0, 1].
+
+The frozen encoder is not part of the state dict (it is rebuilt from `config.encoder`), so
+model.safetensors holds the trained parts, the feature normalisation and the retrieval database.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from lerobot.rewards.pretrained import PreTrainedRewardModel
+from torch import Tensor, nn
+
+from stdr_models.configuration_stdr import STDRConfig
+
+
+@dataclass
+class STDROutput:
+    """Per-sample outputs of one scoring pass (all tensors of shape (B,) unless noted)."""
+
+    reward: Tensor
+    stage: Tensor  # after the gates
+    raw_stage: Tensor  # the discriminator's argmax
+    progress: Tensor  # fused progress in [0, 1]
+    progress_reg: Tensor
+    vae_error: Tensor
+    grasp_prob: Tensor
+    distance: Tensor  # normalised Mahalanobis distance to the stage's expert features
+
+
+class StageDiscriminator(nn.Module):
+    def __init__(self, feature_dim: int, proj_dim: int, hidden: int, num_stages: int) -> None:
+        super().__init__()
+        self.proj = nn.Sequential(nn.Linear(feature_dim, proj_dim), nn.LayerNorm(proj_dim), nn.ReLU())
+        self.lstm = nn.LSTM(proj_dim, hidden, batch_first=True)
+        self.head = nn.Linear(hidden, num_stages)
+
+    def forward(self, window: Tensor) -> Tensor:  # (B, L, D) -> (B, K)
+        out, _ = self.lstm(self.proj(window))
+        return self.head(out[:, -1])
+
+
+class WindowVAE(nn.Module):
+    """VAE over a window of channel-pooled, standardised frame features (a fixed target: no collapse)."""
+
+    def __init__(self, window: int, pooled_dim: int, hidden: int, latent: int) -> None:
+        super().__init__()
+        n = window * pooled_dim
+        self.enc = nn.Sequential(nn.Linear(n, hidden), nn.ReLU(), nn.Linear(hidden, 2 * latent))
+        self.dec = nn.Sequential(nn.Linear(latent, hidden), nn.ReLU(), nn.Linear(hidden, n))
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:  # x (B, L*P)
+        mu, logvar = self.enc(x).chunk(2, dim=-1)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if self.training else mu
+        return self.dec(z), mu, logvar
+
+
+class FiLMProgress(nn.Module):
+    """Phi(o_t, e_k): two FiLM-modulated layers on the frozen features, then a fusion MLP."""
+
+    def __init__(self, feature_dim: int, hidden: int, num_stages: int, emb_dim: int) -> None:
+        super().__init__()
+        self.embedding = nn.Embedding(num_stages, emb_dim)
+        self.l1, self.l2 = nn.Linear(feature_dim, hidden), nn.Linear(hidden, hidden)
+        self.film1, self.film2 = nn.Linear(emb_dim, 2 * hidden), nn.Linear(emb_dim, 2 * hidden)
+        self.fusion = nn.Sequential(nn.Linear(hidden, hidden // 2), nn.ReLU(), nn.Linear(hidden // 2, 1))
+
+    @staticmethod
+    def _film(x: Tensor, film: nn.Linear, e: Tensor) -> Tensor:
+        gamma, beta = film(e).chunk(2, dim=-1)
+        return F.relu((1 + gamma) * x + beta)
+
+    def fused(self, feats: Tensor, stage: Tensor) -> Tensor:  # (..., D), (...) -> (..., H)
+        e = self.embedding(stage)
+        return self._film(self.l2(self._film(self.l1(feats), self.film1, e)), self.film2, e)
+
+    def forward(self, feats: Tensor, stage: Tensor) -> tuple[Tensor, Tensor]:
+        h = self.fused(feats, stage)
+        return torch.sigmoid(self.fusion(h)).squeeze(-1), h
+
+
+class STDRRewardModel(PreTrainedRewardModel):
+    config_class = STDRConfig
+    name = "stdr"
+
+    def __init__(self, config: STDRConfig, database_size: int = 0, **kwargs) -> None:
+        super().__init__(config)
+        cfg = config
+        self.k_eff = cfg.num_stages if cfg.use_stage else 1
+        d, p = cfg.feature_dim, cfg.proj_dim
+        if d % p:
+            raise ValueError(f"feature_dim {d} must be a multiple of proj_dim {p} (channel pooling for the VAE)")
+        self.discriminator = StageDiscriminator(d, p, cfg.lstm_hidden, cfg.num_stages)
+        self.vae = WindowVAE(cfg.window, p, cfg.vae_hidden, cfg.vae_latent)
+        self.grasp = nn.Sequential(nn.Linear(d, cfg.grasp_hidden), nn.ReLU(), nn.Linear(cfg.grasp_hidden, 1))
+        self.progress = FiLMProgress(d, cfg.progress_hidden, self.k_eff, cfg.stage_embedding_dim)
+        h = cfg.progress_hidden
+        # Feature standardisation (from expert training frames) and the fusion statistics.
+        self.register_buffer("feat_mean", torch.zeros(d))
+        self.register_buffer("feat_std", torch.ones(d))
+        self.register_buffer("stage_mean", torch.zeros(self.k_eff, h))
+        self.register_buffer("stage_precision", torch.eye(h).repeat(self.k_eff, 1, 1))
+        self.register_buffer("db_h", torch.zeros(database_size, h))
+        self.register_buffer("db_progress", torch.zeros(database_size))
+        self.register_buffer("db_stage", torch.zeros(database_size, dtype=torch.long))
+        self._encoder = None  # frozen trunk, outside the state dict: see encoder()
+
+    # -- loading -------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: STDRConfig | None = None, **kwargs):
+        """LeRobot's loader, sized for the stored retrieval database; mismatches are errors."""
+        from pathlib import Path
+
+        from safetensors import safe_open
+
+        path = Path(str(pretrained_name_or_path))
+        if config is None:
+            config = STDRConfig.from_pretrained(pretrained_name_or_path)
+        weights = path / "model.safetensors"
+        if not weights.exists():
+            raise FileNotFoundError(f"{path}: no model.safetensors (not an STDR checkpoint?)")
+        with safe_open(str(weights), framework="pt") as f:
+            size = f.get_slice("db_progress").get_shape()[0]
+        try:
+            return super().from_pretrained(pretrained_name_or_path, config=config, strict=True, database_size=size,
+                                           **kwargs)
+        except RuntimeError as e:  # shape mismatches: another K, encoder or architecture
+            raise ValueError(f"{path}: the checkpoint does not fit this configuration ({e})") from e
+
+    def encoder(self):
+        """The frozen image trunk named by the config (built on first use, on the model's device)."""
+        from stdr_models.encoders import FrozenEncoder
+
+        if self._encoder is None:
+            enc = FrozenEncoder(self.config.encoder, pretrained=self.config.encoder_pretrained,
+                                device=str(self.feat_mean.device))
+            if enc.spec.dim != self.config.feature_dim:
+                raise ValueError(f"encoder {enc.spec.name} gives {enc.spec.dim}-d features but the model was built "
+                                 f"for {self.config.feature_dim}")
+            object.__setattr__(self, "_encoder", enc)
+        return self._encoder
+
+    # -- pieces --------------------------------------------------------------------------------
+    def normalise(self, feats: Tensor) -> Tensor:
+        return (feats - self.feat_mean) / self.feat_std
+
+    def vae_input(self, window_n: Tensor) -> Tensor:  # (B, L, D) normalised -> (B, L*P)
+        b, length, d = window_n.shape
+        return window_n.view(b, length, self.config.proj_dim, d // self.config.proj_dim).mean(-1).flatten(1)
+
+    def vae_error(self, window_n: Tensor) -> Tensor:
+        x = self.vae_input(window_n)
+        recon, _, _ = self.vae(x)
+        return ((recon - x) ** 2).mean(-1)
+
+    def distance(self, h: Tensor, stage: Tensor) -> Tensor:
+        """Normalised Mahalanobis distance sqrt(diff' P diff / dim) to the stage's expert mean."""
+        diff = h - self.stage_mean[stage]
+        m = torch.einsum("bi,bij,bj->b", diff, self.stage_precision[stage], diff)
+        return torch.sqrt(m.clamp_min(0) / h.shape[-1])
+
+    def nearest_progress(self, h: Tensor, stage: Tensor) -> Tensor:
+        if self.db_h.shape[0] == 0:
+            return torch.zeros(h.shape[0], device=h.device)
+        dist = torch.cdist(h, self.db_h)
+        dist = dist.masked_fill(self.db_stage[None, :] != stage[:, None], float("inf"))
+        k = min(self.config.neighbours, self.db_h.shape[0])
+        vals, idx = dist.topk(k, largest=False)
+        prog = self.db_progress[idx]
+        valid = torch.isfinite(vals)
+        return (prog * valid).sum(-1) / valid.sum(-1).clamp_min(1)
+
+    # -- scoring -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def score(self, window: Tensor, success: Tensor | None = None) -> STDROutput:
+        """Score windows of raw frame features (B, L, D), current frame last."""
+        cfg = self.config
+        wn = self.normalise(window)
+        cur = wn[:, -1]
+        b = window.shape[0]
+        zeros = torch.zeros(b, device=window.device)
+        raw = self.discriminator(wn).argmax(-1) if cfg.use_stage else torch.zeros(b, dtype=torch.long,
+                                                                                device=window.device)
+        stage = raw.clone()
+        err = self.vae_error(wn)
+        if cfg.use_ood_gates:
+            stage = torch.where(err > cfg.delta, torch.zeros_like(stage), stage)
+        grasp = torch.sigmoid(self.grasp(cur)).squeeze(-1)
+        if cfg.gate_grasp:
+            blocked = (stage > cfg.grasp_stage) & (grasp < 0.5)
+            stage = torch.where(blocked, torch.full_like(stage, cfg.grasp_stage), stage)
+        if cfg.use_progress:
+            p_reg, _ = self.progress(cur, stage)
+            h = self.progress.fused(wn, stage[:, None].expand(-1, wn.shape[1])).mean(1)
+            d = self.distance(h, stage)
+            if cfg.use_ood_gates:
+                g = torch.sigmoid(-cfg.kappa * d)
+                p = g * p_reg + (1 - g) * self.nearest_progress(h, stage)
+                p = torch.where(d > cfg.eta, zeros, p)
+            else:
+                p = p_reg
+        else:
+            p_reg = p = d = zeros
+        k = float(self.k_eff)
+        reward = ((stage.float() + p) / k).clamp(0.0, 1.0)
+        reward = torch.nan_to_num(reward, nan=0.0, posinf=1.0, neginf=0.0)
+        if success is not None:
+            reward = torch.where(success.to(reward.device).bool(), torch.ones_like(reward), reward)
+        return STDROutput(reward, stage, raw, p, p_reg, err, grasp, d)
+
+    # -- LeRobot API ---------------------------------------------------------------------------
+    def _batch_window(self, batch: dict[str, Tensor]) -> Tensor:
+        """Frames of the batch's window (B, L, C, H, W) or (B, C, H, W) floats in [0, 1] -> features."""
+        key = f"observation.images.{self.config.camera}"
+        if key not in batch:
+            raise KeyError(f"batch has no {key!r} (the camera this model was trained on)")
+        x = batch[key]
+        if x.ndim == 4:
+            x = x[:, None].expand(-1, self.config.window, -1, -1, -1)
+        b, length = x.shape[:2]
+        if length != self.config.window:
+            raise ValueError(f"expected a window of {self.config.window} frames, got {length}")
+        frames = (x.flatten(0, 1).permute(0, 2, 3, 1).clamp(0, 1) * 255).round().to(torch.uint8)
+        if frames.shape[1] != self.config.image_size or frames.shape[2] != self.config.image_size:
+            raise ValueError(f"frames are {tuple(frames.shape[1:3])}, the model expects "
+                             f"{self.config.image_size}x{self.config.image_size} (use make_stdr_pre_post_processors)")
+        return self.encoder()(frames).view(b, length, -1)
+
+    def compute_reward(self, batch: dict[str, Tensor]) -> Tensor:
+        success = batch.get("next.success")
+        if success is not None:
+            success = success.reshape(-1)
+        return self.score(self._batch_window(batch), success).reward
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """Training loss on a LeRobot batch (window of frames + `stage_index`, `grasp` labels): the
+        discriminator's cross-entropy and the grasp gate's BCE; the progress losses need whole
+        trajectories and are trained by recipes.train_reward."""
+        feats = self._batch_window(batch)
+        wn = self.normalise(feats)
+        y = batch["stage_index"].reshape(-1).long()
+        loss = F.cross_entropy(self.discriminator(wn), y)
+        logs = {"stage_ce": float(loss)}
+        if "grasp" in batch:
+            g = F.binary_cross_entropy_with_logits(self.grasp(wn[:, -1]).squeeze(-1), batch["grasp"].reshape(-1).float())
+            loss = loss + g
+            logs["grasp_bce"] = float(g)
+        return loss, logs
