@@ -42,6 +42,16 @@ class STDROutput:
     distance: Tensor  # normalised Mahalanobis distance to the stage's expert features
 
 
+def load_config(path) -> STDRConfig:
+    """The checkpoint's config.json (LeRobot's registry resolves its "type"); not STDR's is an error."""
+    from lerobot.configs.rewards import RewardModelConfig
+
+    config = RewardModelConfig.from_pretrained(path)
+    if not isinstance(config, STDRConfig):
+        raise ValueError(f"{path} holds a {type(config).__name__} checkpoint, not an STDR one")
+    return config
+
+
 class StageDiscriminator(nn.Module):
     def __init__(self, feature_dim: int, proj_dim: int, hidden: int, num_stages: int) -> None:
         super().__init__()
@@ -129,7 +139,7 @@ class STDRRewardModel(PreTrainedRewardModel):
 
         path = Path(str(pretrained_name_or_path))
         if config is None:
-            config = STDRConfig.from_pretrained(pretrained_name_or_path)
+            config = load_config(pretrained_name_or_path)
         weights = path / "model.safetensors"
         if not weights.exists():
             raise FileNotFoundError(f"{path}: no model.safetensors (not an STDR checkpoint?)")
@@ -256,7 +266,8 @@ class STDRRewardModel(PreTrainedRewardModel):
         loss = F.cross_entropy(self.discriminator(wn), y)
         logs = {"stage_ce": float(loss)}
         if "grasp" in batch:
-            g = F.binary_cross_entropy_with_logits(self.grasp(wn[:, -1]).squeeze(-1), batch["grasp"].reshape(-1).float())
+            logits = self.grasp(wn[:, -1]).squeeze(-1)
+            g = F.binary_cross_entropy_with_logits(logits, batch["grasp"].reshape(-1).float())
             loss = loss + g
             logs["grasp_bce"] = float(g)
         return loss, logs

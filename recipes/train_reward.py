@@ -1,0 +1,104 @@
+"""Train an STDR reward model on a dataset's expert demos (and its random rollouts as negatives).
+
+    python -m recipes.train_reward --dataset data/pick-place --out checkpoints/pick-place
+    python -m recipes.train_reward --dataset data/pick-place --labels truth   # oracle labels, no annotation
+
+Writes a LeRobot-format checkpoint (config.json + model.safetensors) plus train_report.json.
+Frames are encoded once (cached, see stdr_models.features); training runs on the features.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+
+@dataclass
+class Args:
+    dataset: Path = Path("data/pick-place")  # LeRobot dataset with stage labels
+    out: Path = Path("checkpoints/stdr")  # checkpoint folder (refused if it exists, see --overwrite)
+    labels: str = "active"  # "active": the annotator's stage_index; "truth": simulator truth (oracle)
+    camera: str | None = None  # default: the dataset's first camera
+    encoder: str = "efficientnet-lite0"
+    random_encoder: bool = False  # explicit opt-in to a randomly initialised trunk
+    image_size: int | None = None  # default: the dataset's image size
+    window: int = 8
+    epochs: int = 30
+    steps: int | None = None  # overrides epochs
+    batch_size: int = 64
+    learning_rate: float = 1e-3
+    consistency: bool = True  # encode weak/strong augmented views for L_cons (3x encoding)
+    use_stage: bool = True
+    use_progress: bool = True
+    use_grasp_gate: bool = True
+    use_ood_gates: bool = True
+    seed: int = 0
+    device: str = "auto"
+    overwrite: bool = False
+    cache_dir: Path | None = None
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+def main(argv=None) -> Path:
+    from stdr_data import contract as C
+    from stdr_data.dataclass_cli import parse_dataclass
+    from stdr_data.info import dataset_summary
+    from stdr_models.configuration_stdr import STDRConfig
+    from stdr_models.encoders import FrozenEncoder
+    from stdr_models.features import VIEWS, dataset_fingerprint, load_episodes
+    from stdr_models.training import train_stdr
+
+    args = parse_dataclass(Args, argv, __doc__)
+    device = resolve_device(args.device)
+    if args.out.exists() and any(args.out.iterdir()) and not args.overwrite:
+        raise SystemExit(f"{args.out} exists: pass --overwrite to replace it")
+    summary = dataset_summary(args.dataset)
+    meta = json.loads((args.dataset / "meta" / C.STDR_META_FILE).read_text())
+    camera = args.camera or next(iter(summary["cameras"]))
+    if camera not in summary["cameras"]:
+        raise SystemExit(f"{args.dataset} has no camera {camera!r}: {', '.join(summary['cameras'])}")
+    size = args.image_size or summary["cameras"][camera][0]
+    if args.labels == "truth":
+        names, label_source = meta["stage_names"], "truth"
+    else:
+        active = meta.get("active_labels", {})
+        if "stage_names" not in active:
+            raise SystemExit(f"{args.dataset} has no active labels: run `stdr-data annotate` or pass --labels truth")
+        names, label_source = active["stage_names"], active["annotator"]
+    grasp_stage = meta.get("grasp_stage") if names == meta.get("stage_names") else None
+    dim = FrozenEncoder(args.encoder, pretrained=not args.random_encoder).spec.dim
+    cfg = STDRConfig(encoder=args.encoder, encoder_pretrained=not args.random_encoder, camera=camera,
+                     image_size=size, window=args.window, stage_names=list(names), grasp_stage=grasp_stage,
+                     feature_dim=dim, use_stage=args.use_stage, use_progress=args.use_progress,
+                     use_grasp_gate=args.use_grasp_gate, use_ood_gates=args.use_ood_gates,
+                     dataset_fingerprint=dataset_fingerprint(args.dataset), label_source=label_source,
+                     learning_rate=args.learning_rate, epochs=args.epochs, batch_size=args.batch_size, seed=args.seed,
+                     device=device)
+    t0 = time.perf_counter()
+    views = VIEWS if args.consistency else ("plain",)
+    episodes = load_episodes(args.dataset, encoder=args.encoder, pretrained=not args.random_encoder,
+                             image_size=size, camera=camera, labels=args.labels, views=views, device=device,
+                             cache_dir=args.cache_dir)
+    t1 = time.perf_counter()
+    model, report = train_stdr(cfg, episodes, device=device, steps=args.steps)
+    t2 = time.perf_counter()
+    model.save_pretrained(args.out)
+    report |= {"dataset": str(args.dataset), "encode_seconds": t1 - t0, "train_seconds": t2 - t1,
+               "episodes": len(episodes), "experts": sum(e.kind == "expert" for e in episodes), "device": device}
+    (args.out / "train_report.json").write_text(json.dumps(report, indent=2))
+    print(f"saved {args.out} (delta={report['delta']:.3f}, database {report['database_size']} frames, "
+          f"encode {t1 - t0:.0f}s, train {t2 - t1:.0f}s)")
+    return args.out
+
+
+if __name__ == "__main__":
+    main()

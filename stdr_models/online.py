@@ -1,0 +1,81 @@
+"""The online STDR reward: the hot path of RL.
+
+`STDRReward` scores N parallel environments per step. Each new frame is encoded once; a rolling
+window of the last L features per environment feeds the stage discriminator, the VAE and the
+fusion. After `reset(env_ids)` an environment's window is refilled with its next frame (as the
+training windows are padded with an episode's first frame). Deterministic; batched; CPU here,
+CUDA when present.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stdr_models.modeling_stdr import STDROutput, STDRRewardModel
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+class STDRReward:
+    def __init__(self, model: STDRRewardModel, num_envs: int = 1) -> None:
+        self.model = model.eval()
+        self.config = model.config
+        self.num_envs = num_envs
+        self.device = model.feat_mean.device
+        self._encoder = model.encoder()
+        self._window = torch.zeros(num_envs, self.config.window, self.config.feature_dim, device=self.device)
+        self._fresh = torch.ones(num_envs, dtype=torch.bool, device=self.device)
+        self.last: STDROutput | None = None
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, *, device: str = "auto", num_envs: int = 1) -> STDRReward:
+        from stdr_models.modeling_stdr import load_config
+
+        config = load_config(path)
+        config.device = resolve_device(device)
+        model = STDRRewardModel.from_pretrained(path, config=config)
+        return cls(model.to(config.device), num_envs)
+
+    @property
+    def image_size(self) -> int:
+        return self.config.image_size
+
+    def reset(self, env_ids=None) -> None:
+        """Start new episodes in these environments (all when None)."""
+        if env_ids is None:
+            self._fresh[:] = True
+        else:
+            self._fresh[torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=self.device)] = True
+
+    def _resize(self, frames: np.ndarray) -> np.ndarray:
+        s = self.image_size
+        if frames.shape[1] == s and frames.shape[2] == s:
+            return frames
+        import cv2
+
+        return np.stack([cv2.resize(f, (s, s), interpolation=cv2.INTER_AREA) for f in frames])
+
+    @torch.no_grad()
+    def __call__(self, frames: np.ndarray, success: np.ndarray | None = None) -> np.ndarray:
+        """frames (N, H, W, 3) uint8, success (N,) -> rewards (N,) float32 in [0, 1]."""
+        if frames.ndim != 4 or frames.shape[0] != self.num_envs or frames.shape[-1] != 3:
+            raise ValueError(f"expected frames of shape ({self.num_envs}, H, W, 3), got {frames.shape}")
+        if frames.dtype != np.uint8:
+            raise ValueError(f"expected uint8 frames, got {frames.dtype}")
+        feats = self._encoder(torch.from_numpy(np.ascontiguousarray(self._resize(frames))))
+        w = torch.roll(self._window, shifts=-1, dims=1)
+        w[:, -1] = feats
+        fresh = self._fresh
+        w[fresh] = feats[fresh][:, None].expand(-1, self.config.window, -1)
+        self._window = w
+        self._fresh = torch.zeros_like(fresh)
+        s = None if success is None else torch.as_tensor(np.asarray(success), device=self.device)
+        self.last = self.model.score(w, s)
+        return self.last.reward.cpu().numpy().astype(np.float32)
