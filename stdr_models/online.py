@@ -54,6 +54,16 @@ class STDRReward:
         else:
             self._fresh[torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=self.device)] = True
 
+    @torch.no_grad()
+    def prime(self, env_ids, frames: np.ndarray) -> None:
+        """Start new episodes in `env_ids` with their first (reset) frames (len(env_ids), H, W, 3)."""
+        ids = torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=self.device)
+        if len(ids) == 0:
+            return
+        feats = self._encoder(torch.from_numpy(np.ascontiguousarray(self._resize(frames))))
+        self._window[ids] = feats[:, None].expand(-1, self.config.window, -1)
+        self._fresh[ids] = False
+
     def _resize(self, frames: np.ndarray) -> np.ndarray:
         s = self.image_size
         if frames.shape[1] == s and frames.shape[2] == s:

@@ -41,3 +41,21 @@ def button_copy(button_dataset, tmp_path) -> Path:
     dst = tmp_path / "button"
     shutil.copytree(button_dataset, dst)
     return dst
+
+
+@pytest.fixture(scope="session")
+def tiny_model(pick_place_dataset, tmp_path_factory) -> tuple:
+    """A tiny STDR checkpoint trained for a few steps on pick_place_dataset: (path, episodes, report, cache)."""
+    from stdr_models.configuration_stdr import STDRConfig
+    from stdr_models.features import dataset_fingerprint, load_episodes
+    from stdr_models.training import train_stdr
+
+    cache = tmp_path_factory.mktemp("features")
+    cfg = STDRConfig(stage_names=["reach", "grasp", "move", "place"], grasp_stage=1, camera="corner",
+                     image_size=64, window=4, device="cpu", dataset_fingerprint=dataset_fingerprint(pick_place_dataset))
+    eps = load_episodes(pick_place_dataset, encoder=cfg.encoder, pretrained=True, image_size=64, camera="corner",
+                        labels="truth", views=("plain", "weak", "strong"), cache_dir=cache, progress=False)
+    model, report = train_stdr(cfg, eps, steps=60, progress=False)
+    path = tmp_path_factory.mktemp("ckpt") / "stdr"
+    model.save_pretrained(path)
+    return path, eps, report, cache

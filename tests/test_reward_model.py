@@ -105,22 +105,6 @@ def test_progress_targets_and_rewind_clips():
 
 
 # -- end to end on a real (tiny) dataset ---------------------------------------------------------
-@pytest.fixture(scope="module")
-def tiny_model(pick_place_dataset, tmp_path_factory):
-    from stdr_models.features import dataset_fingerprint, load_episodes
-    from stdr_models.training import train_stdr
-
-    cache = tmp_path_factory.mktemp("features")
-    cfg = STDRConfig(stage_names=["reach", "grasp", "move", "place"], grasp_stage=1, camera="corner",
-                     image_size=64, window=4, device="cpu", dataset_fingerprint=dataset_fingerprint(pick_place_dataset))
-    eps = load_episodes(pick_place_dataset, encoder=cfg.encoder, pretrained=True, image_size=64, camera="corner",
-                        labels="truth", views=("plain", "weak", "strong"), cache_dir=cache, progress=False)
-    model, report = train_stdr(cfg, eps, steps=60, progress=False)
-    path = tmp_path_factory.mktemp("ckpt") / "stdr"
-    model.save_pretrained(path)
-    return path, eps, report, cache
-
-
 def test_checkpoint_layout_and_calibration(tiny_model):
     path, _, report, _ = tiny_model
     assert (path / "config.json").exists() and (path / "model.safetensors").exists()

@@ -1,0 +1,126 @@
+"""STDR as the reward of Gymnasium envs and SB3 vectorised envs.
+
+- `CameraFrameWrapper` (inside each env, also inside SubprocVecEnv workers) renders the camera the
+  reward model was trained on with the one tuned MuJoCo renderer and puts it in
+  `info["stdr_frame"]` after every step (and reset).
+- `STDRVecEnvReward` (an SB3 `VecEnvWrapper`) scores all envs' frames in one batch in the main
+  process and replaces the rewards. With SB3's auto-reset, the frame in a finished env's info is
+  its terminal frame: it is scored, then that env's window is reset.
+- `STDRRewardWrapper` does the same for a single Gymnasium env.
+Success comes from `info["success"]` (MetaWorld) or `info["is_success"]`; the env's own reward is
+kept in `info["env_reward"]`.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from stdr_models.online import STDRReward
+
+FRAME_KEY = "stdr_frame"
+
+
+def info_success(info: dict) -> bool:
+    return bool(info.get("success", info.get("is_success", False)))
+
+
+class CameraFrameWrapper(gym.Wrapper):
+    """Adds the rendered camera frame (uint8 HxWx3, upright) to `info` on reset and every step."""
+
+    def __init__(self, env: gym.Env, camera: str, size: int) -> None:
+        super().__init__(env)
+        self.camera, self.size = camera, size
+        self._renderer = None
+
+    def _frame(self) -> np.ndarray:
+        from stdr_data.render import CameraRenderer
+
+        base = self.env.unwrapped
+        if self._renderer is None:  # created in the process that steps the env (GL contexts are per process)
+            self._renderer = CameraRenderer(base.model, [self.camera], self.size, self.size)
+        return self._renderer.render(base.data)[self.camera]
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info[FRAME_KEY] = self._frame()
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info[FRAME_KEY] = self._frame()
+        return obs, reward, terminated, truncated, info
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        return super().close()
+
+
+class STDRRewardWrapper(gym.Wrapper):
+    """Single Gymnasium env: the reward becomes STDR's (the env must carry a CameraFrameWrapper)."""
+
+    def __init__(self, env: gym.Env, reward: STDRReward) -> None:
+        super().__init__(env)
+        if reward.num_envs != 1:
+            raise ValueError("STDRRewardWrapper scores one env: build the STDRReward with num_envs=1")
+        self.stdr = reward
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.stdr.reset()
+        if FRAME_KEY in info:
+            self.stdr.prime([0], info[FRAME_KEY][None])
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if FRAME_KEY not in info:
+            raise KeyError("no camera frame in info: wrap the env in CameraFrameWrapper first")
+        info["env_reward"] = reward
+        r = self.stdr(info[FRAME_KEY][None], np.array([info_success(info)]))
+        return obs, float(r[0]), terminated, truncated, info
+
+
+try:
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+except ImportError:  # pragma: no cover - SB3 is a dependency; kept importable without it
+    VecEnvWrapper = object  # type: ignore[assignment,misc]
+
+
+class STDRVecEnvReward(VecEnvWrapper):
+    """SB3 vectorised env whose rewards are STDR's, batched over the envs."""
+
+    def __init__(self, venv, reward: STDRReward) -> None:
+        super().__init__(venv)
+        if reward.num_envs != venv.num_envs:
+            raise ValueError(f"the STDRReward was built for {reward.num_envs} envs, the VecEnv has {venv.num_envs}")
+        self.stdr = reward
+
+    def _reset_frames(self, env_ids) -> None:
+        """Seed the windows of freshly reset envs with their reset frames (SB3 keeps reset infos)."""
+        infos = getattr(self.venv, "reset_infos", None) or []
+        ids = [i for i in env_ids if i < len(infos) and FRAME_KEY in infos[i]]
+        self.stdr.reset(env_ids)
+        if ids:
+            self.stdr.prime(ids, np.stack([infos[i].pop(FRAME_KEY) for i in ids]))
+
+    def reset(self):
+        obs = self.venv.reset()
+        self._reset_frames(list(range(self.num_envs)))
+        return obs
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        frames = []
+        for i, info in enumerate(infos):
+            if FRAME_KEY not in info:
+                raise KeyError(f"env {i}: no camera frame in info: wrap each env in CameraFrameWrapper")
+            frames.append(info.pop(FRAME_KEY))  # the terminal frame for a finished env (SB3 auto-reset)
+            info["env_reward"] = float(rewards[i])
+        success = np.array([info_success(info) for info in infos])
+        stdr = self.stdr(np.stack(frames), success)
+        if dones.any():
+            self._reset_frames(np.flatnonzero(dones).tolist())
+        return obs, stdr.astype(np.float32), dones, infos
