@@ -33,3 +33,13 @@ def test_stages_rrd_written_and_readable(button_dataset, tmp_path):
 def test_stages_unknown_episode(button_dataset, capsys, tmp_path):
     assert viz_main(["stages", str(button_dataset), "--episode", "99", "--save", str(tmp_path / "x.rrd")]) == 2
     assert "no episode 99" in capsys.readouterr().err
+
+
+def test_rewards_rrd(tiny_model, pick_place_dataset, tmp_path, monkeypatch):
+    monkeypatch.setenv("STDR_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "rewards.rrd"
+    assert viz_main(["rewards", str(pick_place_dataset), "--checkpoint", str(tiny_model[0]), "--episode", "1",
+                     "--save", str(out), "--device", "cpu"]) == 0
+    reward = [v for _, v in _series(out, "/reward/reward")]
+    truth = [v for _, v in _series(out, "/stage/truth")]
+    assert len(reward) == len(truth) > 10 and all(0.0 <= r <= 1.0 for r in reward)

@@ -2,6 +2,7 @@
 
     stdr-viz stages DATASET [--episode N] [--save out.rrd]   # without --save: spawns the Rerun viewer
     stdr-viz stages DATASET --episode N --png sheet.png      # static contact sheet, no viewer needed
+    stdr-viz rewards DATASET --checkpoint C [--episode N] [--save out.rrd]   # a reward model's view
 """
 
 from __future__ import annotations
@@ -21,6 +22,12 @@ def build_parser() -> argparse.ArgumentParser:
     stages.add_argument("--save", type=Path, default=None, help="write an .rrd file instead of spawning a viewer")
     stages.add_argument("--png", type=Path, default=None, help="write a contact sheet (frames + stage colour bars)")
     stages.add_argument("--camera", default=None, help="camera for the contact sheet (default: the first)")
+    rewards = sub.add_parser("rewards", help="frames beside a reward model's stage, progress and reward")
+    rewards.add_argument("dataset", type=Path)
+    rewards.add_argument("--checkpoint", type=Path, required=True)
+    rewards.add_argument("--episode", type=int, default=0)
+    rewards.add_argument("--save", type=Path, default=None)
+    rewards.add_argument("--device", default="auto")
     return parser
 
 
@@ -31,6 +38,14 @@ def main(argv: list[str] | None = None) -> int:
             from viz.stages import contact_sheet
 
             print(f"wrote {contact_sheet(args.dataset, args.episode, args.png, camera=args.camera)}")
+            return 0
+        if args.command == "rewards":
+            from viz.rewards import log_rewards
+
+            path = log_rewards(args.dataset, args.checkpoint, args.episode, save=args.save, spawn=args.save is None,
+                               device=args.device)
+            if path is not None:
+                print(f"wrote {path} (open it with: rerun {path})")
             return 0
         if args.command == "stages":
             from viz.stages import log_stages

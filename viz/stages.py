@@ -21,8 +21,13 @@ def _load_episode(root: Path, episode: int):
     return LeRobotDataset(f"local/{root.name}", root=root, episodes=[episode])
 
 
-def log_stages(root: Path, episode: int = 0, save: Path | None = None, spawn: bool = False) -> Path | None:
-    """Log one episode to Rerun: spawn a viewer, or write an .rrd file when `save` is given."""
+def log_episode(root: Path, episode: int, panels: dict[str, dict[str, np.ndarray]], *, app_id: str,
+                save: Path | None = None, spawn: bool = False) -> Path | None:
+    """Log one episode's camera frames and time series to Rerun (spawn a viewer, or write `save`).
+
+    `panels` maps a plot name to its series (name -> one value per frame); each plot gets its own
+    time-series view beside the cameras, with the stage names as a text panel.
+    """
     import rerun as rr
     import rerun.blueprint as rrb
 
@@ -32,40 +37,52 @@ def log_stages(root: Path, episode: int = 0, save: Path | None = None, spawn: bo
     ds = _load_episode(root, episode)
     names = meta.get("stage_names") or []
     cams = [C.camera_of(k) for k in ds.meta.video_keys + ds.meta.image_keys]
-    series = [k for k in (C.TRUTH_STAGE, C.STAGE) if k in ds.meta.features]
     if not cams:
         raise ValueError(f"{root}: the dataset has no camera to show")
-
     blueprint = rrb.Blueprint(
         rrb.Horizontal(
             rrb.Grid(*[rrb.Spatial2DView(origin=f"camera/{c}", name=c) for c in cams]),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="stage", name="stage index"),
+                *[rrb.TimeSeriesView(origin=panel, name=panel) for panel in panels],
                 rrb.TextDocumentView(origin="info", name="stages"),
-                row_shares=[3, 1],
+                row_shares=[3] * len(panels) + [1],
             ),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
     )
-    rr.init("stdr-stages", spawn=spawn, default_blueprint=blueprint)
+    rr.init(app_id, spawn=spawn, default_blueprint=blueprint)
     if save is not None:
         rr.save(save, default_blueprint=blueprint)
     doc = [f"# {meta.get('task', root.name)} - episode {episode}", ""]
     doc += [f"{i}. {n}" for i, n in enumerate(names)] or ["(no stage names in meta/stdr.json)"]
     rr.log("info", rr.TextDocument("\n".join(doc), media_type=rr.MediaType.MARKDOWN), static=True)
-    for key in series:
-        rr.log(f"stage/{key}", rr.SeriesLines(names=key), static=True)
+    for panel, series in panels.items():
+        for key in series:
+            rr.log(f"{panel}/{key}", rr.SeriesLines(names=key), static=True)
     for t in range(len(ds)):
         item = ds[t]
         rr.set_time("frame", sequence=t)
         for c in cams:
             img = (item[C.image_key(c)].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
             rr.log(f"camera/{c}", rr.Image(img))
-        for key in series:
-            rr.log(f"stage/{key}", rr.Scalars(float(item[key])))
+        for panel, series in panels.items():
+            for key, values in series.items():
+                rr.log(f"{panel}/{key}", rr.Scalars(float(values[t])))
     rr.disconnect()  # flushes and closes the file sink / viewer connection
     return save
+
+
+def log_stages(root: Path, episode: int = 0, save: Path | None = None, spawn: bool = False) -> Path | None:
+    """Stage timelines of one episode: simulator truth and the active annotation where present."""
+    from stdr_data.annotate.apply import named_labels
+
+    _load_episode(Path(root), episode)  # a clear error for an episode that does not exist
+    series = {}
+    for name, key in (("truth", C.TRUTH_STAGE), (None, C.STAGE)):
+        with contextlib.suppress(ValueError):
+            series[key] = named_labels(Path(root), name)[episode]
+    return log_episode(root, episode, {"stage": series}, app_id="stdr-stages", save=save, spawn=spawn)
 
 
 def contact_sheet(root: Path, episode: int, out: Path, frames: int = 8, camera: str | None = None) -> Path:
