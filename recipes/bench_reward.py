@@ -27,7 +27,7 @@ import torch
 class Args:
     checkpoint: Path | None = None  # default: an untrained STDR model (same cost)
     size: int = 128
-    window: int = 8
+    window: int = 16
     steps: int = 20  # timed steps per setting
     envs: list[int] | None = None  # default 1 8 32
     threads: int | None = None  # torch intra-op threads (default: torch's)

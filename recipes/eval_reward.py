@@ -4,6 +4,7 @@ expert from random/failed episodes by mean reward. Prints and saves JSON + a PNG
 
     python -m recipes.eval_reward --checkpoint checkpoints/pick-place --dataset data/pick-place-heldout
 
+Stage accuracy is also given with a 2-frame slack at boundaries (MetaWorld runs at 80 fps: 25 ms).
 VOC and AUROC are computed on the model's own reward (the 1.0-on-success override is left out, so
 the success flag cannot carry the score); `reward_with_success` curves are plotted too.
 """
@@ -37,6 +38,16 @@ def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
     return float(greater + 0.5 * ties)
 
 
+def within(pred: np.ndarray, truth: np.ndarray, frames: int) -> np.ndarray:
+    """Per frame: does the prediction match the truth at some frame at most `frames` away? (boundary slack)"""
+    n = len(truth)
+    ok = np.zeros(n, dtype=bool)
+    for shift in range(-frames, frames + 1):
+        idx = np.clip(np.arange(n) + shift, 0, n - 1)
+        ok |= pred == truth[idx]
+    return ok
+
+
 @torch.no_grad()
 def score_episodes(model, episodes, device: str) -> dict[int, dict[str, np.ndarray]]:
     from stdr_models.features import windows
@@ -59,8 +70,10 @@ def evaluate(model, episodes, device: str) -> tuple[dict, dict]:
     experts = [e for e in episodes if e.kind == "expert"]
     others = [e for e in episodes if e.kind != "expert"]
     cfg = model.config
-    acc = [float(np.mean(scores[e.episode]["stage"] == e.truth_stage)) for e in experts
-           if e.truth_stage is not None and cfg.use_stage and e.truth_stage.max() < cfg.num_stages]
+    scored = [e for e in experts
+              if e.truth_stage is not None and cfg.use_stage and e.truth_stage.max() < cfg.num_stages]
+    acc = [float(np.mean(scores[e.episode]["stage"] == e.truth_stage)) for e in scored]
+    tol = [float(np.mean(within(scores[e.episode]["stage"], e.truth_stage, 2))) for e in scored]
     voc = []
     for e in experts:
         r = scores[e.episode]["reward"]
@@ -69,6 +82,7 @@ def evaluate(model, episodes, device: str) -> tuple[dict, dict]:
     report = {
         "episodes": len(episodes), "experts": len(experts), "negatives": len(others),
         "stage_accuracy": float(np.mean(acc)) if acc else None,
+        "stage_accuracy_within_2_frames": float(np.mean(tol)) if tol else None,
         "voc": float(np.mean(voc)) if voc else None,
         "voc_min": float(np.min(voc)) if voc else None,
         "auroc_expert_vs_negative": auroc([mean_r[e.episode] for e in experts], [mean_r[e.episode] for e in others]),

@@ -26,7 +26,7 @@ class Args:
     encoder: str = "efficientnet-lite0"
     random_encoder: bool = False  # explicit opt-in to a randomly initialised trunk
     image_size: int | None = None  # default: the dataset's image size
-    window: int = 8
+    window: int = 16
     epochs: int = 30
     steps: int | None = None  # overrides epochs
     batch_size: int = 64

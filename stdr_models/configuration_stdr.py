@@ -22,7 +22,7 @@ class STDRConfig(RewardModelConfig):
     encoder_pretrained: bool = True  # False only when asked for: random trunk weights
     camera: str = "corner"  # dataset camera the model looks at (observation.images.<camera>)
     image_size: int = 128  # frames are resized to image_size x image_size
-    window: int = 8  # L: frames in the discriminator's / VAE's window
+    window: int = 16  # L: frames in the discriminator's / VAE's window (0.2 s at 80 fps)
 
     # --- stages -----------------------------------------------------------------------------
     stage_names: list[str] = field(default_factory=lambda: ["stage_1", "stage_2"])

@@ -129,7 +129,7 @@ def encode_dataset(root: Path, *, encoder: str, pretrained: bool, image_size: in
     frames_src = DatasetFrames(root, camera)
     enc = FrozenEncoder(encoder, pretrained=pretrained, device=device)
     results: dict[str, dict[int, np.ndarray]] = {view: {} for view, _ in todo}
-    for ep in tqdm(sorted(frames_src._length), desc=f"encoding {root.name}", unit="ep", disable=not progress):
+    for ep in tqdm(frames_src.episodes, desc=f"encoding {root.name}", unit="ep", disable=not progress):
         frames = _resize(np.stack(frames_src.fetch(ep, list(range(frames_src.length(ep))))), image_size)
         for view, _ in todo:
             results[view][ep] = enc.encode(augment(frames, view, seed=ep)).astype(np.float32)
@@ -147,7 +147,7 @@ def load_episodes(root: Path, *, encoder: str, pretrained: bool, image_size: int
                   cache_dir: Path | None = None, progress: bool = True) -> list[EpisodeData]:
     """Features + labels of every episode. `labels`: "active" (stage_index, from an annotator),
     "truth" (the simulator's), or "none" (evaluation data without labels)."""
-    from stdr_data.annotate.apply import _has, frame_table, named_labels
+    from stdr_data.annotate.apply import frame_table, has_feature, named_labels
     from stdr_data.episode_columns import read_episode_table
 
     root = Path(root)
@@ -155,9 +155,9 @@ def load_episodes(root: Path, *, encoder: str, pretrained: bool, image_size: int
                            views=views, device=device, cache_dir=cache_dir, progress=progress)
     table = read_episode_table(root)
     stage = None if labels == "none" else named_labels(root, None if labels == "active" else "truth")
-    truth = named_labels(root, "truth") if _has(root, C.TRUTH_STAGE) else None
-    grasp_col = C.GRASP if _has(root, C.GRASP) else (C.TRUTH_GRASP if _has(root, C.TRUTH_GRASP) else None)
-    cols = [c for c in (grasp_col, C.SUCCESS) if c and _has(root, c)]
+    truth = named_labels(root, "truth") if has_feature(root, C.TRUTH_STAGE) else None
+    grasp_col = C.GRASP if has_feature(root, C.GRASP) else (C.TRUTH_GRASP if has_feature(root, C.TRUTH_GRASP) else None)
+    cols = [c for c in (grasp_col, C.SUCCESS) if c and has_feature(root, c)]
     frames = frame_table(root, cols)
     out = []
     for ep, g in frames.groupby("episode_index"):

@@ -98,8 +98,8 @@ def contact_sheet(root: Path, episode: int, out: Path, frames: int = 8, camera: 
 
     root = Path(root)
     src = DatasetFrames(root, camera)
-    if episode not in src._length:
-        raise ValueError(f"{root}: no episode {episode} (the dataset has {len(src._length)})")
+    if episode not in src.episodes:
+        raise ValueError(f"{root}: no episode {episode} (the dataset has {len(src.episodes)})")
     n = src.length(episode)
     idx = np.unique(np.linspace(0, n - 1, min(frames, n)).round().astype(int)).tolist()
     images = src.fetch(episode, idx)

@@ -45,7 +45,7 @@ def write_labels(root: Path, labels: dict[int, np.ndarray], *, name: str, stage_
     if not name.replace("-", "").replace("_", "").isalnum():
         raise ValueError(f"annotation name {name!r} must be letters, digits, '-' or '_'")
     table = read_episode_table(root)
-    frames = frame_table(root, [C.TRUTH_GRASP] if _has(root, C.TRUTH_GRASP) else [])
+    frames = frame_table(root, [C.TRUTH_GRASP] if has_feature(root, C.TRUTH_GRASP) else [])
     k = len(stage_names)
     missing = sorted(set(table.index) - set(labels))
     if missing:
@@ -107,7 +107,7 @@ def write_labels(root: Path, labels: dict[int, np.ndarray], *, name: str, stage_
     return root
 
 
-def _has(root: Path, feature: str) -> bool:
+def has_feature(root: Path, feature: str) -> bool:
     info = json.loads((Path(root) / "meta" / "info.json").read_text())
     return feature in info["features"]
 
@@ -119,13 +119,13 @@ def named_labels(root: Path, name: str | None = None) -> dict[int, np.ndarray]:
 
     root = Path(root)
     if name is None:
-        if not _has(root, C.STAGE):
+        if not has_feature(root, C.STAGE):
             raise ValueError(f"{root} has no active labels (no '{C.STAGE}' column): run stdr-data annotate first")
         df = frame_table(root, [C.STAGE])
         return {int(ep): np.stack(g.sort_values("frame_index")[C.STAGE].to_numpy()).reshape(-1)
                 for ep, g in df.groupby("episode_index")}
     if name == "truth":
-        if not _has(root, C.TRUTH_STAGE):
+        if not has_feature(root, C.TRUTH_STAGE):
             raise ValueError(f"{root} has no '{C.TRUTH_STAGE}' column: it was not made by a simulator")
         df = frame_table(root, [C.TRUTH_STAGE])
         return {int(ep): np.stack(g.sort_values("frame_index")[C.TRUTH_STAGE].to_numpy()).reshape(-1)

@@ -26,6 +26,10 @@ class DatasetFrames:
         self._start = {int(e): int(s) for e, s in zip(eps["episode_index"], eps["dataset_from_index"], strict=True)}
         self._length = {int(e): int(n) for e, n in zip(eps["episode_index"], eps["length"], strict=True)}
 
+    @property
+    def episodes(self) -> list[int]:
+        return sorted(self._length)
+
     def length(self, episode: int) -> int:
         return self._length[episode]
 
