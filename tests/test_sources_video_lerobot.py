@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -14,8 +15,14 @@ from stdr_data import contract as C
 from stdr_data.cli import main as cli_main
 from stdr_data.episode_columns import read_episode_table
 
-DROID = Path(__file__).resolve().parents[2] / "shared" / "data" / "droid"
-needs_droid = pytest.mark.skipif(not (DROID / "index.json").exists(), reason=f"DROID clips not found at {DROID}")
+_CANDIDATES = [Path(p) for p in filter(None, [os.environ.get("STDR_DROID_DIR")])] + [
+    Path(__file__).resolve().parents[2] / "shared" / "data" / "droid",  # ../shared next to the checkout
+    Path("/work/shared/data/droid"),
+]
+DROID = next((p for p in _CANDIDATES if (p / "index.json").exists()), _CANDIDATES[-1])
+needs_droid = pytest.mark.skipif(not (DROID / "index.json").exists(),
+                                 reason="DROID clips not found (set STDR_DROID_DIR); looked in "
+                                        + ", ".join(map(str, _CANDIDATES)))
 
 
 @pytest.fixture()
