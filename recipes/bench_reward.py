@@ -26,7 +26,7 @@ import torch
 @dataclass
 class Args:
     checkpoint: Path | None = None  # default: an untrained STDR model (same cost)
-    size: int = 128
+    size: int = 128  # camera / render resolution; frames are resized to the model's image_size
     window: int = 16
     steps: int = 20  # timed steps per setting
     envs: list[int] | None = None  # default 1 8 32
@@ -63,11 +63,12 @@ def main(argv=None) -> None:
     cfg = model.config
     enc = model.encoder()
     rng = np.random.default_rng(0)
-    rfps = render_fps(cfg.image_size, args.steps)
-    print(f"render loop (MetaWorld, {cfg.image_size}x{cfg.image_size}): {rfps:.1f} frames/s")
+    rfps = render_fps(args.size, args.steps)
+    print(f"render loop (MetaWorld, {args.size}x{args.size}): {rfps:.1f} frames/s; model input "
+          f"{cfg.image_size}x{cfg.image_size}")
     print(f"{'envs':>5s} {'online f/s':>11s} {'naive f/s':>10s} {'online/naive':>12s} {'reward/render':>14s}")
     for n in args.envs or [1, 8, 32]:
-        frames = rng.integers(0, 256, size=(args.steps + 1, n, cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
+        frames = rng.integers(0, 256, size=(args.steps + 1, n, args.size, args.size, 3), dtype=np.uint8)
         online = STDRReward(model, num_envs=n)
         online(frames[0])
         t0 = time.perf_counter()
@@ -75,11 +76,11 @@ def main(argv=None) -> None:
             online(frames[t])
         online_fps = n * args.steps / (time.perf_counter() - t0)
 
-        buf = np.repeat(frames[0][:, None], cfg.window, axis=1)  # (n, L, H, W, 3)
+        buf = np.repeat(online.resize_frames(frames[0])[:, None], cfg.window, axis=1)  # (n, L, H, W, 3)
         t0 = time.perf_counter()
         with torch.no_grad():
             for t in range(1, args.steps + 1):
-                buf = np.concatenate([buf[:, 1:], frames[t][:, None]], axis=1)
+                buf = np.concatenate([buf[:, 1:], online.resize_frames(frames[t])[:, None]], axis=1)
                 feats = enc(torch.from_numpy(buf.reshape(-1, *buf.shape[2:]))).view(n, cfg.window, -1)
                 model.score(feats)
         naive_fps = n * args.steps / (time.perf_counter() - t0)

@@ -60,11 +60,12 @@ class STDRReward:
         ids = torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=self.device)
         if len(ids) == 0:
             return
-        feats = self._encoder(torch.from_numpy(np.ascontiguousarray(self._resize(frames))))
+        feats = self._encoder(torch.from_numpy(np.ascontiguousarray(self.resize_frames(frames))))
         self._window[ids] = feats[:, None].expand(-1, self.config.window, -1)
         self._fresh[ids] = False
 
-    def _resize(self, frames: np.ndarray) -> np.ndarray:
+    def resize_frames(self, frames: np.ndarray) -> np.ndarray:
+        """Frames at the model's input size (camera frames may be larger: INTER_AREA downscale)."""
         s = self.image_size
         if frames.shape[1] == s and frames.shape[2] == s:
             return frames
@@ -79,7 +80,7 @@ class STDRReward:
             raise ValueError(f"expected frames of shape ({self.num_envs}, H, W, 3), got {frames.shape}")
         if frames.dtype != np.uint8:
             raise ValueError(f"expected uint8 frames, got {frames.dtype}")
-        feats = self._encoder(torch.from_numpy(np.ascontiguousarray(self._resize(frames))))
+        feats = self._encoder(torch.from_numpy(np.ascontiguousarray(self.resize_frames(frames))))
         w = torch.roll(self._window, shifts=-1, dims=1)
         w[:, -1] = feats
         fresh = self._fresh
