@@ -118,17 +118,14 @@ def named_labels(root: Path, name: str | None = None) -> dict[int, np.ndarray]:
     from stdr_data.segments import Segment, segments_to_labels
 
     root = Path(root)
-    if name is None:
-        if not has_feature(root, C.STAGE):
-            raise ValueError(f"{root} has no active labels (no '{C.STAGE}' column): run stdr-data annotate first")
-        df = frame_table(root, [C.STAGE])
-        return {int(ep): np.stack(g.sort_values("frame_index")[C.STAGE].to_numpy()).reshape(-1)
-                for ep, g in df.groupby("episode_index")}
-    if name == "truth":
-        if not has_feature(root, C.TRUTH_STAGE):
-            raise ValueError(f"{root} has no '{C.TRUTH_STAGE}' column: it was not made by a simulator")
-        df = frame_table(root, [C.TRUTH_STAGE])
-        return {int(ep): np.stack(g.sort_values("frame_index")[C.TRUTH_STAGE].to_numpy()).reshape(-1)
+    if name is None or name == "truth":
+        column = C.STAGE if name is None else C.TRUTH_STAGE
+        if not has_feature(root, column):
+            raise ValueError(f"{root} has no active labels (no '{C.STAGE}' column): run stdr-data annotate first"
+                             if name is None else
+                             f"{root} has no '{C.TRUTH_STAGE}' column: it was not made by a simulator")
+        df = frame_table(root, [column])
+        return {int(ep): np.stack(g.sort_values("frame_index")[column].to_numpy()).reshape(-1)
                 for ep, g in df.groupby("episode_index")}
     table = read_episode_table(root)
     cols = [f"{name}_subtask_names", f"{name}_subtask_start_frames", f"{name}_subtask_end_frames"]
