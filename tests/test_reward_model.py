@@ -168,3 +168,21 @@ def test_lerobot_registry_and_compute_reward(tiny_model, pick_place_dataset):
     batch = {k: v[None] for k, v in item.items() if isinstance(v, torch.Tensor)}
     r = model.compute_reward(batch)
     assert r.shape == (1,) and 0.0 <= float(r) <= 1.0
+
+
+def test_lerobot_processors_resize_for_the_model(tiny_model, pick_place_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.rewards.factory import make_reward_pre_post_processors
+
+    from stdr_models.modeling_stdr import load_config
+
+    path, *_ = tiny_model
+    cfg = load_config(path)
+    cfg.device = "cpu"
+    cfg.image_size = 48  # a model input smaller than the dataset's 64x64 frames
+    pre, _ = make_reward_pre_post_processors(cfg)
+    item = LeRobotDataset("x", root=pick_place_dataset)[3]
+    out = pre({k: v for k, v in item.items() if k.startswith("observation.")})
+    img = out["observation.images.corner"]
+    assert img.shape == (1, 3, 48, 48)
+    assert float(img.min()) >= 0.0 and float(img.max()) <= 1.0
