@@ -39,12 +39,12 @@ def bare_loop(args: Args) -> tuple[int, float]:
 
     t0 = time.perf_counter()  # like the conversion, this includes making the env and renderer
     with MetaWorldSource(MetaWorldConfig(args.task, cameras=(args.camera,), size=args.size)) as src:
-        env, policy, renderer = src.env, src._expert, src.renderer
+        env, policy, renderer = src.env, src.expert, src.renderer
         frames = 0
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             for slot in range(args.episodes):
-                obs = src._reset(episode_seed(args.seed, "expert", slot))
+                obs = src.reset(episode_seed(args.seed, "expert", slot))
                 success_at = None
                 for t in range(src.horizon):
                     renderer.render(env.data)

@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from stdr_data import contract as C
 from stdr_data.episode_columns import write_episode_columns
-from stdr_data.segments import Segment, labels_to_segments, sarm_columns, segments_to_labels, temporal_proportions
+from stdr_data.segments import Segment, label_columns, labels_to_segments, segments_to_labels, temporal_proportions
 from stdr_data.sources.metaworld import PLATFORM, ROBOT_TYPE, MetaWorldConfig, MetaWorldSource
 from stdr_data.writer import AppenderProcess, StagedDatasetWriter, write_json_atomic
 
@@ -28,16 +28,13 @@ def episode_plan(episodes: int, negatives: int) -> list[tuple[str, str, int]]:
 
 
 def _finish(spec, fps: float, source_meta: dict):
-    """Episode columns and dataset metadata, written once every shard is aggregated."""
+    """Episode columns and dataset metadata, written once LeRobot has finalized the dataset."""
 
     def finish(root: Path, records: dict[str, dict]) -> None:
         labels = [segments_to_labels([Segment(*s) for s in r["segments"]], r["length"]) for r in records.values()]
-        columns: dict[str, dict[int, object]] = {}
-        for i, (rec, lab) in enumerate(zip(records.values(), labels, strict=True)):
-            sarm = sarm_columns(lab, list(spec.names), fps)
-            for prefix in ("", C.SPARSE_PREFIX, C.TRUTH_PREFIX):  # legacy SARM, SARM sparse, truth
-                for suffix, value in sarm.items():
-                    columns.setdefault(f"{prefix}{suffix}", {})[i] = value
+        columns: dict[str, dict[int, object]] = label_columns(
+            dict(enumerate(labels)), list(spec.names), fps, ("", C.SPARSE_PREFIX, C.TRUTH_PREFIX))
+        for i, rec in enumerate(records.values()):
             columns.setdefault(C.EPISODE_KIND, {})[i] = rec["kind"]
             columns.setdefault(C.EPISODE_SEED, {})[i] = int(rec["seed"])
             columns.setdefault(C.EPISODE_RETRIES, {})[i] = int(rec["retries"])

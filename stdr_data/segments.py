@@ -72,6 +72,18 @@ def sarm_columns(labels: np.ndarray, stage_names: list[str], fps: float) -> dict
     }
 
 
+def label_columns(labels: dict[int, np.ndarray], stage_names: list[str], fps: float,
+                  prefixes: tuple[str, ...]) -> dict[str, dict[int, list]]:
+    """Episode columns (column -> episode -> value) holding each episode's segments under every prefix
+    ("" = LeRobot's legacy SARM names, "sparse_" = SARM's, "truth_" / "<annotation>_" = ours)."""
+    columns: dict[str, dict[int, list]] = {}
+    for ep, lab in labels.items():
+        for suffix, value in sarm_columns(lab, stage_names, fps).items():
+            for prefix in prefixes:
+                columns.setdefault(f"{prefix}{suffix}", {})[int(ep)] = value
+    return columns
+
+
 def temporal_proportions(episode_labels: list[np.ndarray], stage_names: list[str]) -> dict[str, float]:
     """Mean fraction of an episode spent in each stage (SARM's prior ᾱ_k), normalised to sum to 1."""
     k = len(stage_names)

@@ -214,8 +214,9 @@ class STDRRewardModel(PreTrainedRewardModel):
             blocked = (stage > cfg.grasp_stage) & (grasp < 0.5)
             stage = torch.where(blocked, torch.full_like(stage, cfg.grasp_stage), stage)
         if cfg.use_progress:
-            p_reg, _ = self.progress(cur, stage)
-            h = self.progress.fused(wn, stage[:, None].expand(-1, wn.shape[1])).mean(1)
+            fused = self.progress.fused(wn, stage[:, None].expand(-1, wn.shape[1]))  # every frame of the window
+            p_reg = torch.sigmoid(self.progress.fusion(fused[:, -1])).squeeze(-1)  # = progress(cur, stage)
+            h = fused.mean(1)
             d = self.distance(h, stage)
             if cfg.use_ood_gates:
                 g = torch.sigmoid(-cfg.kappa * d)

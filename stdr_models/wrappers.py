@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from stdr_models.online import STDRReward
 
@@ -83,10 +84,6 @@ class STDRRewardWrapper(gym.Wrapper):
         return obs, float(r[0]), terminated, truncated, info
 
 
-try:
-    from stable_baselines3.common.vec_env import VecEnvWrapper
-except ImportError:  # pragma: no cover - SB3 is a dependency; kept importable without it
-    VecEnvWrapper = object  # type: ignore[assignment,misc]
 
 
 class STDRVecEnvReward(VecEnvWrapper):

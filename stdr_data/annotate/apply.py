@@ -20,7 +20,7 @@ import numpy as np
 
 from stdr_data import contract as C
 from stdr_data.episode_columns import read_episode_table, write_episode_columns
-from stdr_data.segments import check_monotone_labels, sarm_columns, temporal_proportions
+from stdr_data.segments import check_monotone_labels, label_columns, temporal_proportions
 from stdr_data.writer import write_json_atomic
 
 
@@ -76,13 +76,9 @@ def write_labels(root: Path, labels: dict[int, np.ndarray], *, name: str, stage_
     shutil.rmtree(stripped, ignore_errors=True)
 
     fps = float(src.meta.fps)
-    columns: dict[str, dict[int, object]] = {}
-    for ep in table.index:
-        sarm = sarm_columns(labels[ep], stage_names, fps)
-        for prefix in ("", C.SPARSE_PREFIX, f"{name}_"):
-            for suffix, value in sarm.items():
-                columns.setdefault(f"{prefix}{suffix}", {})[int(ep)] = value
-        columns.setdefault(C.EPISODE_ANNOTATOR, {})[int(ep)] = name
+    columns: dict[str, dict[int, object]] = label_columns(
+        {int(ep): labels[ep] for ep in table.index}, stage_names, fps, ("", C.SPARSE_PREFIX, f"{name}_"))
+    columns[C.EPISODE_ANNOTATOR] = {int(ep): name for ep in table.index}
     write_episode_columns(staging, columns)
 
     meta_path = root / "meta" / C.STDR_META_FILE  # our metadata is not copied by LeRobot's tools

@@ -95,7 +95,7 @@ class MetaWorldSource:
         if not 1 <= self.horizon <= env.max_path_length:
             raise ValueError(f"horizon must be in [1, {env.max_path_length}], got {self.horizon}")
         self.fps = int(round(1.0 / env.dt))
-        self._expert = ENV_POLICY_MAP[config.task]()
+        self.expert = ENV_POLICY_MAP[config.task]()  # the scripted policy (metaworld.policies)
         self._probes = MetaWorldProbeReader(env, config.task)
         self.renderer = CameraRenderer(env.model, list(config.cameras), config.size, config.size)
 
@@ -109,7 +109,8 @@ class MetaWorldSource:
         return int(self.env.action_space.shape[0])
 
     # -- episodes -----------------------------------------------------------------------------
-    def _reset(self, seed: int) -> np.ndarray:
+    def reset(self, seed: int) -> np.ndarray:
+        """Reset to the initial configuration drawn from `seed`; returns the observation."""
         self.env.seed(seed)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -125,9 +126,9 @@ class MetaWorldSource:
         """Record one episode. Experts stop `tail` frames after the first success or at the horizon;
         random rollouts run `negative_length` frames."""
         cfg = self.config
-        obs = self._reset(seed)
+        obs = self.reset(seed)
         if kind == "expert":
-            policy: Callable[[np.ndarray], np.ndarray] = self._expert.get_action
+            policy: Callable[[np.ndarray], np.ndarray] = self.expert.get_action
             max_frames, stop_after_success = self.horizon, True
         elif kind == "random":
             rng = np.random.default_rng(seed)

@@ -33,6 +33,9 @@ class Clip:
 
 
 def _probe(path: Path) -> tuple[int, float, int, int]:
+    """(frames, fps, height, width) without decoding the whole clip: the container's frame count
+    (counted by decoding only where the container does not record it, e.g. some webm) and one
+    decoded frame to prove the stream is readable. The conversion decodes each clip once."""
     import av
 
     try:
@@ -40,11 +43,23 @@ def _probe(path: Path) -> tuple[int, float, int, int]:
             if not container.streams.video:
                 raise ValueError(f"{path}: no video stream")
             stream = container.streams.video[0]
-            n = sum(1 for _ in container.decode(stream))
-            fps = float(stream.average_rate or 0)
-            return n, fps, stream.codec_context.height, stream.codec_context.width
+            first = next(container.decode(stream), None)
+            if first is None:
+                return 0, 0.0, 0, 0
+            n = stream.frames or 1 + sum(1 for _ in container.decode(stream))
+            return n, float(stream.average_rate or 0), stream.codec_context.height, stream.codec_context.width
     except av.error.FFmpegError as e:
         raise ValueError(f"{path}: unreadable video ({e})") from e
+
+
+def _square(img: np.ndarray, size: int, cv2) -> np.ndarray:
+    """Shorter side to `size`, then the centred size x size crop."""
+    h, w = img.shape[:2]
+    scale = size / min(h, w)
+    img = cv2.resize(img, (max(size, round(w * scale)), max(size, round(h * scale))), interpolation=cv2.INTER_AREA)
+    h, w = img.shape[:2]
+    top, left = (h - size) // 2, (w - size) // 2
+    return np.ascontiguousarray(img[top : top + size, left : left + size])
 
 
 def decode(path: Path, size: int | None = None) -> np.ndarray:
@@ -53,18 +68,13 @@ def decode(path: Path, size: int | None = None) -> np.ndarray:
     import cv2
 
     frames = []
-    with av.open(str(path)) as container:
-        for frame in container.decode(video=0):
-            img = frame.to_ndarray(format="rgb24")
-            if size is not None:
-                h, w = img.shape[:2]
-                scale = size / min(h, w)
-                img = cv2.resize(img, (max(size, round(w * scale)), max(size, round(h * scale))),
-                                 interpolation=cv2.INTER_AREA)
-                h, w = img.shape[:2]
-                top, left = (h - size) // 2, (w - size) // 2
-                img = img[top : top + size, left : left + size]
-            frames.append(np.ascontiguousarray(img))
+    try:
+        with av.open(str(path)) as container:
+            for frame in container.decode(video=0):
+                frames.append(_square(frame.to_ndarray(format="rgb24"), size, cv2) if size else
+                              frame.to_ndarray(format="rgb24"))
+    except av.error.FFmpegError as e:
+        raise ValueError(f"{path}: unreadable video ({e})") from e
     return np.stack(frames)
 
 
