@@ -121,3 +121,50 @@ class STDRVecEnvReward(VecEnvWrapper):
         if dones.any():
             self._reset_frames(np.flatnonzero(dones).tolist())
         return obs, stdr.astype(np.float32), dones, infos
+
+
+class TaskReward(gym.Wrapper):
+    """The env's own rewards on the common [0, 1] scale: `sparse` = the success indicator, `dense` =
+    the env's shaped reward divided by its `reward_scale` (the paper's Human-Dense), 1.0 on success."""
+
+    def __init__(self, env: gym.Env, kind: str) -> None:
+        super().__init__(env)
+        if kind not in ("sparse", "dense"):
+            raise ValueError(f"TaskReward kind must be 'sparse' or 'dense', got {kind!r}")
+        self.kind = kind
+        self.scale = float(getattr(env.unwrapped, "reward_scale", getattr(env, "reward_scale", 1.0)))
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["env_reward"] = float(reward)
+        success = info_success(info)
+        if self.kind == "sparse":
+            r = float(success)
+        else:
+            r = 1.0 if success else float(np.clip(reward / self.scale, 0.0, 1.0))
+        return obs, r, terminated, truncated, info
+
+
+class AbsorbingSuccess(VecEnvWrapper):
+    """Pays a successful terminal step the return of staying in success forever, 1/(1-gamma).
+
+    Episodes end at success. With a dense reward in [0, 1], a single 1.0 at the end would make
+    hovering just short of success worth more than succeeding (~0.99/(1-gamma) vs 1.0), so
+    policies learn to avoid finishing; treating success as an absorbing state with reward 1 removes
+    that trap for every reward type alike."""
+
+    def __init__(self, venv, gamma: float) -> None:
+        super().__init__(venv)
+        if not 0.0 < gamma < 1.0:
+            raise ValueError(f"gamma must be in (0, 1), got {gamma}")
+        self.bonus = 1.0 / (1.0 - gamma)
+
+    def reset(self):
+        return self.venv.reset()
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for i in np.flatnonzero(dones):
+            if info_success(infos[i]) and not infos[i].get("TimeLimit.truncated", False):
+                rewards[i] = self.bonus
+        return obs, rewards, dones, infos

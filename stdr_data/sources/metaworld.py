@@ -13,6 +13,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import gymnasium as gym
 import mujoco
 import numpy as np
 
@@ -68,6 +69,78 @@ class MetaWorldConfig:
                 raise ValueError(f"{name} must be >= 0, got {value}")
 
 
+def seeded_reset(env, seed: int) -> np.ndarray:
+    """Reset an (unwrapped, randomising) MetaWorld env to the initial configuration drawn from `seed`."""
+    env.seed(seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        obs, _ = env.reset()
+    # MetaWorld's reset leaves derived quantities (site/body positions, hence the observation) stale
+    # until the next step: recompute them so frame 0's image, state and truth match the reset state.
+    mujoco.mj_forward(env.model, env.data)
+    obs = env._get_obs()
+    obs[18:36] = obs[:18]  # no previous frame at reset (as MetaWorld's reset does)
+    return obs.astype(np.float64)
+
+
+def make_randomising_env(task: str):
+    """gym.make's MT1 env for `task` with per-episode random initial configurations enabled."""
+    import metaworld  # noqa: F401  (registers Meta-World/* envs)
+
+    check_task(task)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # MetaWorld's obs-space warnings on every reset
+        gym_env = gym.make("Meta-World/MT1", env_name=task, seed=0)
+        gym_env.reset(seed=0)  # sets an MT1 task (goal observable), then we seed per episode
+    env = gym_env.unwrapped
+    env._freeze_rand_vec = False
+    env.seeded_rand_vec = True
+    return gym_env
+
+
+class MetaWorldTaskEnv(gym.Wrapper):
+    """A MetaWorld v3 task as a Gymnasium env for RL: random initial configurations drawn from the
+    reset seed (the same draw as the converters' episodes), a horizon (truncation), and
+    `info["is_success"]`; episodes end (terminated) at the first success unless asked otherwise.
+    `reset(seed=s)` starts a reproducible stream of configurations; the unseeded resets that follow
+    (SB3's auto-resets) draw their seeds from it."""
+
+    reward_scale = 10.0  # MetaWorld v3's shaped reward is in [0, 10] (10 = success)
+
+    def __init__(self, task: str, horizon: int | None = None, terminate_on_success: bool = True) -> None:
+        self._gym_env = make_randomising_env(task)
+        # the raw SawyerXYZEnv: gym.make's TimeLimit / AutoTerminateOnSuccess would count across our resets
+        super().__init__(self._gym_env.unwrapped)
+        base = self.env
+        self.task = task
+        self.horizon = int(horizon or base.max_path_length)
+        if not 1 <= self.horizon <= base.max_path_length:
+            raise ValueError(f"horizon must be in [1, {base.max_path_length}], got {self.horizon}")
+        self.terminate_on_success = terminate_on_success
+        self._rng = np.random.default_rng(0)
+        self._t = 0
+
+    def reset(self, *, seed: int | None = None, options=None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._t = 0
+        obs = seeded_reset(self.env, int(self._rng.integers(2**31)))
+        return obs.astype(np.float32), {"is_success": False}
+
+    def step(self, action):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
+        self._t += 1
+        info["is_success"] = bool(info.get("success", False))
+        terminated = bool(terminated) or (self.terminate_on_success and info["is_success"])
+        truncated = bool(truncated) or self._t >= self.horizon
+        return obs.astype(np.float32), float(reward), bool(terminated), truncated, info
+
+    def close(self) -> None:
+        self._gym_env.close()
+
+
 class ExpertFailed(RuntimeError):
     pass
 
@@ -76,20 +149,12 @@ class MetaWorldSource:
     """One MetaWorld task: a single env + renderer, reused for every episode. Close it when done."""
 
     def __init__(self, config: MetaWorldConfig) -> None:
-        import gymnasium as gym
-        import metaworld  # noqa: F401  (registers Meta-World/* envs)
         from metaworld.policies import ENV_POLICY_MAP
 
         self.config = config
         self.spec: StageSpec = stage_spec(config.task)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # MetaWorld's obs-space warnings on every reset
-            self._gym_env = gym.make("Meta-World/MT1", env_name=config.task, seed=0)
-            self._gym_env.reset(seed=0)  # sets an MT1 task (goal observable), then we seed per episode
-        env = self._gym_env.unwrapped
-        env._freeze_rand_vec = False
-        env.seeded_rand_vec = True
-        self.env = env
+        self._gym_env = make_randomising_env(config.task)
+        env = self.env = self._gym_env.unwrapped
         check_cameras(env.model, list(config.cameras), f"MetaWorld {config.task}")
         self.horizon = config.horizon or int(env.max_path_length)
         if not 1 <= self.horizon <= env.max_path_length:
@@ -111,16 +176,7 @@ class MetaWorldSource:
     # -- episodes -----------------------------------------------------------------------------
     def reset(self, seed: int) -> np.ndarray:
         """Reset to the initial configuration drawn from `seed`; returns the observation."""
-        self.env.seed(seed)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            obs, _ = self.env.reset()
-        # MetaWorld's reset leaves derived quantities (site/body positions, hence the observation) stale
-        # until the next step: recompute them so frame 0's image, state and truth match the reset state.
-        mujoco.mj_forward(self.env.model, self.env.data)
-        obs = self.env._get_obs()
-        obs[18:36] = obs[:18]  # no previous frame at reset (as MetaWorld's reset does)
-        return obs.astype(np.float64)
+        return seeded_reset(self.env, seed)
 
     def rollout(self, kind: str, seed: int, render: bool = True) -> Episode:
         """Record one episode. Experts stop `tail` frames after the first success or at the horizon;

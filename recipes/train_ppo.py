@@ -1,0 +1,294 @@
+"""PPO (Stable-Baselines3) on a MetaWorld task with the reward under study.
+
+    python -m recipes.train_ppo --task drawer-open-v3 --reward dense --seed 0
+    python -m recipes.train_ppo --task drawer-open-v3 --reward stdr --reward-checkpoint checkpoints/drawer-open
+    python -m recipes.train_ppo --task button-press-v3 --reward sparse --config cpu-small --seed 1
+    python -m recipes.train_ppo --run-dir runs/drawer-open-v3/stdr/seed0 --resume   # continue a run
+
+The policy observes the state vector; the reward model (STDR variants only) sees the rendered
+camera it was trained on. Rewards share one scale, [0, 1] with 1.0 on success; episodes end at
+success or the horizon, and success pays the absorbing-state return 1/(1-gamma) (see
+stdr_models.wrappers.AbsorbingSuccess; `--success-reward once` pays a single 1.0 instead).
+
+A run folder `<out>/<task>/<reward>/seed<seed>/` holds everything needed to reproduce or resume it:
+config.json (every argument, resolved), eval.csv (one row per evaluation), tb/ (TensorBoard),
+last.zip + last_vecnormalize.pkl (every evaluation), best.zip + best_vecnormalize.pkl.
+Evaluation: every `--eval-every` env steps, `--eval-episodes` deterministic episodes on fixed
+initial configurations (the same for every run), success measured by the env.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# Budgets per configuration (values override the defaults below; flags given explicitly win).
+# paper: the paper's budget (2M steps, 4 seeds, the env's 500-step episodes) for a many-core/GPU machine.
+# cpu-small: what fits about an hour on 2 CPU cores for one task: stdr/sparse/dense x 2 seeds (STDR runs dominate).
+CONFIGS: dict[str, dict] = {
+    "paper": {"total_steps": 2_000_000, "n_envs": 8, "horizon": 500, "eval_every": 20_000, "eval_episodes": 50},
+    "cpu-small": {"total_steps": 40_000, "n_envs": 4, "n_steps": 512, "horizon": 200, "eval_every": 4_000,
+                  "eval_episodes": 10},
+}
+EVAL_SEED = 10_000  # evaluation configurations: seeds EVAL_SEED + i, shared by every run
+CSV_FIELDS = ("steps", "wall_time_s", "env_steps_per_s", "eval_success_rate", "eval_mean_length",
+              "train_success_rate", "train_mean_return", "stdr_mean_stage", "stdr_ood_rate")
+
+
+@dataclass
+class Args:
+    env: str = "metaworld"  # platform
+    task: str = "drawer-open-v3"
+    reward: str = "stdr"  # stdr | stdr-stage-only | stdr-progress-only | stdr-no-grasp | sparse | dense
+    reward_checkpoint: Path | None = None  # STDR checkpoint folder (STDR rewards only)
+    config: str | None = None  # a budget preset: cpu-small | paper
+    seed: int = 0
+    total_steps: int = 100_000  # environment steps (over all envs)
+    n_envs: int = 2
+    horizon: int | None = None  # episode length limit (None: the env's, 500 for MetaWorld)
+    device: str = "auto"  # the policy's and the reward model's device
+    out: Path = Path("runs")
+    run_dir: Path | None = None  # default: <out>/<task>/<reward>/seed<seed>
+    resume: bool = False  # continue the run in run_dir from its last checkpoint
+    overwrite: bool = False
+    eval_every: int = 10_000
+    eval_episodes: int = 10
+    success_reward: str = "absorbing"  # absorbing: success pays 1/(1-gamma); once: a single 1.0
+    render_size: int | None = None  # camera resolution for STDR (default: the model's input size)
+    vec: str = "subproc"  # subproc | dummy
+    torch_threads: int = 1  # intra-op threads in the main process (the env workers use the other cores)
+    # PPO: settings that learn MetaWorld stably with normalised observations and rewards
+    learning_rate: float = 3e-4
+    n_steps: int = 1024  # rollout length per env
+    batch_size: int = 256
+    n_epochs: int = 10
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    target_kl: float | None = None
+    net_arch: list[int] = dataclasses.field(default_factory=lambda: [256, 256])
+    log_std_init: float = -0.5
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        from stdr_models.envs import check_reward
+
+        check_reward(self.reward)
+        if self.config is not None and self.config not in CONFIGS:
+            raise ValueError(f"unknown --config {self.config!r}; choose one of {', '.join(CONFIGS)}")
+        if self.total_steps < 1 or self.n_envs < 1 or self.eval_every < 1 or self.eval_episodes < 0:
+            raise ValueError("total_steps, n_envs and eval_every must be >= 1, eval_episodes >= 0")
+
+
+def resolve_args(args: Args) -> Args:
+    """Apply the --config preset to the fields left at their defaults; fill in the run folder."""
+    if args.config is not None:
+        defaults = Args(reward=args.reward)
+        for key, value in CONFIGS[args.config].items():
+            if getattr(args, key) == getattr(defaults, key):
+                setattr(args, key, value)
+    if args.run_dir is None:
+        args.run_dir = args.out / args.task / args.reward / f"seed{args.seed}"
+    return args
+
+
+def save_config(args: Args, path: Path) -> None:
+    d = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(args).items()}
+    path.write_text(json.dumps(d, indent=2) + "\n")
+
+
+def load_args(run_dir: Path) -> Args:
+    """The arguments a run was started with (what --resume continues)."""
+    path = run_dir / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir}: no config.json, so no run to resume there")
+    d = json.loads(path.read_text())
+    hints = {f.name: f for f in dataclasses.fields(Args)}
+    unknown = set(d) - set(hints)
+    if unknown:
+        raise ValueError(f"{path}: unknown fields {sorted(unknown)}")
+    for key in ("reward_checkpoint", "out", "run_dir"):
+        if d.get(key) is not None:
+            d[key] = Path(d[key])
+    return Args(**d)
+
+
+def evaluate(model, obs_rms, spec, episodes: int, clip_obs: float, epsilon: float) -> tuple[float, float]:
+    """Deterministic episodes on the fixed evaluation configurations: (success rate, mean length)."""
+    if episodes == 0:
+        return float("nan"), float("nan")
+    env = spec.make()
+    successes, lengths = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=EVAL_SEED + i)
+        done, t, success = False, 0, False
+        while not done:
+            x = np.clip((obs - obs_rms.mean) / np.sqrt(obs_rms.var + epsilon), -clip_obs, clip_obs)
+            action, _ = model.predict(x.astype(np.float32), deterministic=True)
+            obs, _, terminated, truncated, info = env.step(action)
+            success = success or bool(info["is_success"])
+            done, t = terminated or truncated, t + 1
+        successes.append(success)
+        lengths.append(t)
+    env.close()
+    return float(np.mean(successes)), float(np.mean(lengths))
+
+
+def make_callback(args: Args, spec, venv, stdr, run_dir: Path, start_steps: int, best: float):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class EvalCSV(BaseCallback):
+        """Evaluates every eval_every steps; writes eval.csv, TensorBoard scalars and checkpoints."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.best = best
+            self.next_eval = (start_steps // args.eval_every + 1) * args.eval_every
+            self.t0, self.s0 = time.time(), start_steps
+            self.stages: list[float] = []
+            self.ood: list[float] = []
+
+        def _on_step(self) -> bool:
+            if stdr is not None and stdr.last is not None:
+                self.stages.append(float(stdr.last.stage.float().mean()))
+                self.ood.append(float((stdr.last.vae_error > stdr.config.delta).float().mean()))
+            if self.num_timesteps >= self.next_eval:
+                self.next_eval += args.eval_every
+                self.write_row()
+            return True
+
+        def write_row(self) -> None:
+            m = self.model
+            vn = m.get_env()
+            success, length = evaluate(m, vn.obs_rms, spec, args.eval_episodes, vn.clip_obs, vn.epsilon)
+            elapsed = time.time() - self.t0
+            prior = read_eval_csv(run_dir / "eval.csv")
+            wall = (prior[-1]["wall_time_s"] if prior else 0.0) + elapsed
+            row = {
+                "steps": self.num_timesteps, "wall_time_s": round(wall, 1),
+                "env_steps_per_s": round((self.num_timesteps - self.s0) / max(elapsed, 1e-9), 1),
+                "eval_success_rate": success, "eval_mean_length": length,
+                "train_success_rate": float(np.mean(m.ep_success_buffer)) if m.ep_success_buffer else float("nan"),
+                "train_mean_return": (float(np.mean([e["r"] for e in m.ep_info_buffer]))
+                                      if m.ep_info_buffer else float("nan")),
+                "stdr_mean_stage": float(np.mean(self.stages)) if self.stages else float("nan"),
+                "stdr_ood_rate": float(np.mean(self.ood)) if self.ood else float("nan"),
+            }
+            self.t0, self.s0, self.stages, self.ood = time.time(), self.num_timesteps, [], []
+            append_eval_csv(run_dir / "eval.csv", row)
+            for key in ("eval_success_rate", "eval_mean_length", "stdr_mean_stage", "stdr_ood_rate"):
+                self.logger.record(f"eval/{key}", row[key])
+            save_checkpoint(m, vn, run_dir, "last")
+            if success > self.best or not (run_dir / "best.zip").exists():
+                self.best = max(success, self.best) if success == success else self.best
+                save_checkpoint(m, vn, run_dir, "best")
+            if args.progress:
+                print(f"[{args.task} {args.reward} seed {args.seed}] {self.num_timesteps} steps: "
+                      f"eval success {success:.2f}, {row['env_steps_per_s']:.0f} env-steps/s", flush=True)
+
+    return EvalCSV()
+
+
+def save_checkpoint(model, venv, run_dir: Path, name: str) -> None:
+    """Policy + normalisation statistics, each written atomically (tmp file, then rename)."""
+    for suffix, save in ((".zip", model.save), ("_vecnormalize.pkl", venv.save)):
+        final = run_dir / f"{name}{suffix}"
+        tmp = run_dir / f".{name}{suffix}.tmp{suffix[-4:]}"
+        save(str(tmp))
+        tmp.replace(final)
+
+
+def read_eval_csv(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def append_eval_csv(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        if new:
+            w.writeheader()
+        w.writerow({k: row[k] for k in CSV_FIELDS})
+        f.flush()
+
+
+def main(argv=None) -> Path:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from stdr_data.dataclass_cli import parse_dataclass
+    from stdr_models.envs import EnvSpec, make_vec_env
+    from stdr_models.online import resolve_device
+
+    args = parse_dataclass(Args, argv, __doc__)
+    if args.resume:
+        if args.run_dir is None:
+            raise SystemExit("--resume needs --run-dir (the folder of the run to continue)")
+        args = dataclasses.replace(load_args(args.run_dir), resume=True, run_dir=args.run_dir)
+    args = resolve_args(args)
+    run_dir: Path = args.run_dir
+    if not args.resume:
+        if run_dir.exists() and any(run_dir.iterdir()):
+            if not args.overwrite:
+                raise SystemExit(f"{run_dir} holds a run already: --resume continues it, --overwrite replaces it")
+            import shutil
+
+            shutil.rmtree(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(args, run_dir / "config.json")
+    elif not (run_dir / "last.zip").exists():
+        raise SystemExit(f"{run_dir}: no last.zip to resume from (the run stopped before its first evaluation); "
+                         "start it again with --overwrite")
+
+    torch.set_num_threads(args.torch_threads)
+    device = resolve_device(args.device)
+    spec = EnvSpec(args.env, args.task, args.horizon)
+    venv, stdr = make_vec_env(spec, args.reward, n_envs=args.n_envs, seed=args.seed, checkpoint=args.reward_checkpoint,
+                              device=device, gamma=args.gamma, success_reward=args.success_reward,
+                              render_size=args.render_size, vec=args.vec)
+    start_steps, best = 0, -1.0
+    if args.resume:
+        venv = VecNormalize.load(str(run_dir / "last_vecnormalize.pkl"), venv)
+        model = PPO.load(run_dir / "last.zip", env=venv, device=device)
+        start_steps = model.num_timesteps
+        rows = read_eval_csv(run_dir / "eval.csv")
+        best = max((r["eval_success_rate"] for r in rows), default=-1.0)
+        rows = [r for r in rows if r["steps"] <= start_steps]  # evaluations after the checkpoint are redone
+        (run_dir / "eval.csv").unlink(missing_ok=True)
+        for r in rows:
+            append_eval_csv(run_dir / "eval.csv", r)
+    else:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=args.gamma)
+        policy_kwargs = {"net_arch": {"pi": args.net_arch, "vf": args.net_arch}, "activation_fn": torch.nn.Tanh,
+                         "log_std_init": args.log_std_init}
+        model = PPO("MlpPolicy", venv, learning_rate=args.learning_rate, n_steps=args.n_steps,
+                    batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma, gae_lambda=args.gae_lambda,
+                    clip_range=args.clip_range, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
+                    max_grad_norm=args.max_grad_norm, target_kl=args.target_kl, policy_kwargs=policy_kwargs,
+                    tensorboard_log=str(run_dir / "tb"), seed=args.seed, device=device, verbose=0)
+    callback = make_callback(args, spec, venv, stdr, run_dir, start_steps, best)
+    try:
+        model.learn(total_timesteps=max(args.total_steps - start_steps, 0), callback=callback,
+                    reset_num_timesteps=not args.resume, tb_log_name="ppo", progress_bar=args.progress)
+        if model.num_timesteps % args.eval_every:  # the final evaluation
+            callback.write_row()
+    finally:
+        venv.close()
+    return run_dir
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,124 @@
+"""RL environments with the reward under study, for the PPO recipes.
+
+One place decides, per reward type, what an env must produce: STDR variants render the camera the
+reward model was trained on (and only they render anything); `sparse` and `dense` use the env's own
+signals. All rewards share one scale, [0, 1] with 1.0 on success; episodes end at success or at the
+horizon, and a success is paid as an absorbing state (`AbsorbingSuccess`) unless asked otherwise.
+
+    venv, stdr = make_vec_env(EnvSpec("metaworld", "drawer-open-v3"), "stdr", n_envs=4, seed=0,
+                              checkpoint="checkpoints/drawer-open", gamma=0.99)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
+
+from stdr_models.online import STDRReward
+from stdr_models.wrappers import AbsorbingSuccess, CameraFrameWrapper, STDRVecEnvReward, TaskReward
+
+# reward name -> config overrides applied to the STDR checkpoint at load time
+STDR_VARIANTS: dict[str, dict] = {
+    "stdr": {},
+    "stdr-stage-only": {"use_progress": False},  # k/K only: no within-stage progress
+    "stdr-no-grasp": {"use_grasp_gate": False},  # the grasp gate never holds the stage back
+    "stdr-progress-only": {},  # needs a checkpoint trained without the discriminator (checked below)
+}
+ENV_REWARDS = ("sparse", "dense")
+REWARDS = (*STDR_VARIANTS, *ENV_REWARDS)
+PLATFORMS = ("metaworld",)
+
+
+def check_reward(reward: str) -> str:
+    if reward not in REWARDS:
+        raise ValueError(f"unknown reward {reward!r}; choose one of {', '.join(REWARDS)}")
+    return reward
+
+
+def needs_images(reward: str) -> bool:
+    return check_reward(reward) in STDR_VARIANTS
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    env: str  # platform
+    task: str
+    horizon: int | None = None  # None: the platform's default episode length
+
+    def __post_init__(self) -> None:
+        if self.env not in PLATFORMS:
+            raise ValueError(f"unknown env platform {self.env!r}; available: {', '.join(PLATFORMS)}")
+
+    def make(self, terminate_on_success: bool = True):
+        """The bare task env (state observations, `info["is_success"]`, truncation at the horizon)."""
+        from stdr_data.sources.metaworld import MetaWorldTaskEnv
+
+        return MetaWorldTaskEnv(self.task, horizon=self.horizon, terminate_on_success=terminate_on_success)
+
+
+def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1) -> STDRReward:
+    """The STDR checkpoint as the online reward, with the ablation `reward` asks for."""
+    from stdr_models.configuration_stdr import STDRConfig  # noqa: F401  (registers "stdr")
+    from stdr_models.modeling_stdr import STDRRewardModel, load_config
+    from stdr_models.online import resolve_device
+
+    if reward not in STDR_VARIANTS:
+        raise ValueError(f"{reward!r} is not an STDR reward")
+    if not (Path(checkpoint) / "config.json").exists():
+        raise FileNotFoundError(f"{checkpoint}: no STDR checkpoint (config.json) there; train one with "
+                                "`python -m recipes.train_reward`")
+    config = load_config(checkpoint)
+    if reward == "stdr-progress-only" and config.use_stage:
+        raise ValueError(f"{checkpoint}: --reward stdr-progress-only needs a reward model trained without the stage "
+                         "discriminator (`python -m recipes.train_reward ... --no-use-stage`); this one has one")
+    if reward != "stdr-progress-only" and not config.use_stage:
+        raise ValueError(f"{checkpoint} was trained without the stage discriminator: use --reward stdr-progress-only")
+    for key, value in STDR_VARIANTS[reward].items():
+        setattr(config, key, value)
+    config.device = resolve_device(device)
+    model = STDRRewardModel.from_pretrained(checkpoint, config=config)
+    return STDRReward(model.to(config.device), num_envs)
+
+
+def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, terminate_on_success: bool):
+    def thunk():
+        import stdr_data  # noqa: F401  (headless GL set-up before MuJoCo loads in a fresh worker)
+
+        env = spec.make(terminate_on_success)
+        if reward in ENV_REWARDS:
+            env = TaskReward(env, reward)
+        if camera is not None:
+            env = CameraFrameWrapper(env, camera, size)
+        return env
+
+    return thunk
+
+
+def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoint: str | Path | None = None,
+                 device: str = "auto", gamma: float = 0.99, success_reward: str = "absorbing",
+                 render_size: int | None = None, vec: str = "subproc") -> tuple[VecEnv, STDRReward | None]:
+    """Training envs: task env -> (camera) -> vectorised -> reward -> absorbing success -> VecMonitor.
+
+    Returns the VecEnv and the STDRReward it scores with (None for env rewards)."""
+    check_reward(reward)
+    if success_reward not in ("absorbing", "once"):
+        raise ValueError(f"success_reward must be 'absorbing' or 'once', got {success_reward!r}")
+    if vec not in ("subproc", "dummy"):
+        raise ValueError(f"vec must be 'subproc' or 'dummy', got {vec!r}")
+    stdr = None
+    camera = size = None
+    if needs_images(reward):
+        if checkpoint is None:
+            raise ValueError(f"--reward {reward} needs --reward-checkpoint (an STDR checkpoint folder)")
+        stdr = load_stdr_reward(reward, checkpoint, device=device, num_envs=n_envs)
+        camera, size = stdr.config.camera, render_size or stdr.image_size
+    fns = [_env_fn(spec, reward, camera, size, True) for _ in range(n_envs)]
+    venv: VecEnv = SubprocVecEnv(fns, start_method="spawn") if vec == "subproc" and n_envs > 1 else DummyVecEnv(fns)
+    venv.seed(seed)
+    if stdr is not None:
+        venv = STDRVecEnvReward(venv, stdr)
+    if success_reward == "absorbing":
+        venv = AbsorbingSuccess(venv, gamma)
+    return VecMonitor(venv, info_keywords=("is_success",)), stdr
