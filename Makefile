@@ -1,15 +1,32 @@
 # The README's two commands: `make demo` (set up + the main job) and `make test` (set up + tests).
 .PHONY: setup demo test lint bench clean
 
-DEMO_TASK ?= button-press-v3
-DEMO_OUT  ?= outputs/demo/$(DEMO_TASK)
+DEMO_TASK      ?= button-press-v3
+DEMO_OUT       ?= outputs/demo/$(DEMO_TASK)
+# changepoint: the offline fallback annotator; oracle: simulator truth; vlm: needs a VLM server
+DEMO_ANNOTATOR ?= changepoint
+PY := .venv/bin/python
 
-setup:
-	@scripts/setup.sh
-
+# The reward-model pipeline for one task at small sizes (about 10 minutes on 2 CPU cores):
+# convert -> annotate -> train reward -> evaluate it on held-out episodes -> short PPO run with it
+# -> learning-curve PNG + table and a Rerun recording of reward curves.
 demo: setup
-	.venv/bin/stdr-data convert metaworld --task $(DEMO_TASK) --episodes 5 --negatives 2 --out $(DEMO_OUT) --overwrite
-	.venv/bin/stdr-data info $(DEMO_OUT)
+	.venv/bin/stdr-data convert metaworld --task $(DEMO_TASK) --episodes 10 --negatives 3 --out $(DEMO_OUT)/data --overwrite --no-progress
+	.venv/bin/stdr-data convert metaworld --task $(DEMO_TASK) --episodes 3 --negatives 2 --seed 1 --out $(DEMO_OUT)/heldout --overwrite --no-progress
+	.venv/bin/stdr-data annotate $(DEMO_OUT)/data --annotator $(DEMO_ANNOTATOR)
+	.venv/bin/stdr-data info $(DEMO_OUT)/data
+	$(PY) -m recipes.train_reward --dataset $(DEMO_OUT)/data --out $(DEMO_OUT)/reward --epochs 15 --overwrite
+	$(PY) -m recipes.eval_reward --checkpoint $(DEMO_OUT)/reward --dataset $(DEMO_OUT)/heldout --out $(DEMO_OUT)/reward_eval
+	$(PY) -m recipes.train_ppo --task $(DEMO_TASK) --reward stdr --reward-checkpoint $(DEMO_OUT)/reward --total-steps 8192 --n-envs 4 --n-steps 256 --horizon 200 --eval-every 2048 --out $(DEMO_OUT)/runs --overwrite --no-progress
+	$(PY) -m recipes.plot_curves $(DEMO_OUT)/runs
+	.venv/bin/stdr-viz rewards $(DEMO_OUT)/heldout --checkpoint $(DEMO_OUT)/reward --save $(DEMO_OUT)/reward_curves.rrd
+	@echo "artefacts:"
+	@echo "  datasets         $(DEMO_OUT)/data (train, annotated by $(DEMO_ANNOTATOR)), $(DEMO_OUT)/heldout"
+	@echo "  reward model     $(DEMO_OUT)/reward (LeRobot layout: config.json + model.safetensors)"
+	@echo "  reward eval      $(DEMO_OUT)/reward_eval"
+	@echo "  PPO run          $(DEMO_OUT)/runs/$(DEMO_TASK)/stdr/seed0 (eval.csv, tb/, best.zip, last.zip)"
+	@echo "  curves + table   $(DEMO_OUT)/runs/curves.png, $(DEMO_OUT)/runs/summary.md"
+	@echo "  Rerun recording  $(DEMO_OUT)/reward_curves.rrd (rerun $(DEMO_OUT)/reward_curves.rrd)"
 
 test: setup
 	.venv/bin/python -m pytest -q tests

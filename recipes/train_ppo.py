@@ -4,6 +4,7 @@
     python -m recipes.train_ppo --task drawer-open-v3 --reward stdr --reward-checkpoint checkpoints/drawer-open
     python -m recipes.train_ppo --task button-press-v3 --reward sparse --config cpu-small --seed 1
     python -m recipes.train_ppo --run-dir runs/drawer-open-v3/stdr/seed0 --resume   # continue a run
+    python -m recipes.train_ppo --run-dir runs/drawer-open-v3/stdr/seed0 --resume --total-steps 200000
 
 The policy observes the state vector; the reward model (STDR variants only) sees the rendered
 camera it was trained on. Rewards share one scale, [0, 1] with 1.0 on success; episodes end at
@@ -237,7 +238,11 @@ def main(argv=None) -> Path:
     if args.resume:
         if args.run_dir is None:
             raise SystemExit("--resume needs --run-dir (the folder of the run to continue)")
+        extend = args.total_steps if args.total_steps != Args.total_steps else None
         args = dataclasses.replace(load_args(args.run_dir), resume=True, run_dir=args.run_dir)
+        if extend is not None:  # `--resume --total-steps N` continues a run to a larger budget
+            args.total_steps = extend
+            save_config(args, args.run_dir / "config.json")
     args = resolve_args(args)
     run_dir: Path = args.run_dir
     if not args.resume:

@@ -2,7 +2,7 @@
 
     stdr-data convert metaworld --task drawer-open-v3 --episodes 30 --negatives 5 --out DIR
     stdr-data info DIR
-    stdr-data annotate DIR --annotator {vlm,oracle,changepoint} [--vlm-url URL --model NAME]
+    stdr-data annotate DIR --annotator {vlm,oracle,changepoint,sarm} [--vlm-url URL --model NAME]
     stdr-data annotate-eval DIR [DIR ...] [--annotation NAME] [--out report.json]
 """
 
@@ -118,7 +118,8 @@ def _add_annotate(sub) -> None:
     ann = sub.add_parser("annotate", help="write stage labels (stage_index + SARM episode columns)",
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ann.add_argument("dataset", type=Path)
-    ann.add_argument("--annotator", choices=["vlm", "oracle", "changepoint"], required=True)
+    ann.add_argument("--annotator", choices=["vlm", "oracle", "changepoint", "sarm"], required=True,
+                     help="sarm: import the subtask annotations of LeRobot's SARM annotation tool")
     ann.add_argument("--name", default=None, help="name the annotation is kept under (default: the annotator's)")
     ann.add_argument("--camera", default=None, help="camera the annotator looks at (default: the first)")
     ann.add_argument("--k", type=int, default=None,

@@ -40,6 +40,33 @@ def make_backend(args: Namespace):
     return TransformersQwenVLBackend(args.model, device=args.device)
 
 
+def sarm_labels(root: Path, table, experts: list[int]) -> tuple[dict[int, np.ndarray], list[str]]:
+    """Per-frame labels from the subtask annotations LeRobot's SARM annotation tool writes, mapped
+    frame by frame with LeRobot's own SARM lookup (`find_stage_and_tau`), so both sides agree."""
+    from lerobot.rewards.sarm.sarm_utils import find_stage_and_tau
+
+    prefix = "sparse_" if f"{C.SPARSE_PREFIX}subtask_names" in table.columns else ""
+    cols = [f"{prefix}subtask_{c}" for c in ("names", "start_frames", "end_frames")]
+    if cols[0] not in table.columns:
+        raise ValueError(f"{root}: no SARM subtask annotations (episode columns sparse_subtask_names or "
+                         "subtask_names); annotate with LeRobot's SARM annotation tool first")
+    missing = [e for e in experts if not isinstance(table.loc[e, cols[0]], (list, np.ndarray))]
+    if missing:
+        raise ValueError(f"{root}: episodes {missing[:10]} have no {cols[0]} (every expert episode needs one)")
+    props_path = root / "meta" / C.SARM_PROPORTIONS_FILE
+    if props_path.exists():
+        stage_names = list(json.loads(props_path.read_text()))
+    else:  # names in order of first appearance
+        stage_names = list(dict.fromkeys(n for e in experts for n in table.loc[e, cols[0]]))
+    labels = {}
+    for e in experts:
+        names, starts, ends = (list(table.loc[e, c]) for c in cols)
+        n = int(table.loc[e, "length"])
+        labels[e] = np.array([find_stage_and_tau(t, n, names, starts, ends, stage_names, {})[0] for t in range(n)],
+                             dtype=np.int64)
+    return labels, stage_names
+
+
 def annotate_dataset(args: Namespace) -> dict:
     root = Path(args.dataset)
     if not (root / "meta" / "info.json").exists():
@@ -57,6 +84,9 @@ def annotate_dataset(args: Namespace) -> dict:
         k = int(max(lab.max() for lab in truth.values())) + 1
         stage_names = meta.get("stage_names") or [f"stage_{i + 1}" for i in range(k)]
         info = {"annotator": "oracle", "source": C.TRUTH_STAGE}
+    elif args.annotator == "sarm":
+        labels, stage_names = sarm_labels(root, table, experts)
+        info = {"annotator": "sarm", "source": "episode columns sparse_subtask_* (or legacy subtask_*)"}
     elif args.annotator == "changepoint":
         from stdr_data.annotate.frames import DatasetFrames
         from stdr_data.annotate.offline import ChangePointAnnotator
