@@ -26,6 +26,7 @@ class Args:
     render_size: int | None = None
     torch_threads: int = 1
     device: str = "auto"
+    compare_encoding: bool = True  # also time STDR with the encoder in the main process
 
 
 def throughput(run_dir: Path) -> float:
@@ -41,20 +42,25 @@ def main(argv=None) -> dict:
 
     args = parse_dataclass(Args, argv, __doc__)
     results = {}
+    runs = [("dense", []), ("stdr", ["--encode-in-workers"])]
+    if args.compare_encoding:
+        runs.append(("stdr", ["--no-encode-in-workers"]))
     with tempfile.TemporaryDirectory() as tmp:
-        for reward in ("dense", "stdr"):
+        for i, (reward, extra) in enumerate(runs):
             flags = ["--task", args.task, "--reward", reward, "--total-steps", str(args.steps),
                      "--n-envs", str(args.n_envs), "--n-steps", str(args.n_steps), "--eval-every", str(args.steps),
                      "--eval-episodes", "0", "--horizon", "200", "--torch-threads", str(args.torch_threads),
-                     "--device", args.device, "--out", tmp, "--no-progress"]
+                     "--device", args.device, "--out", f"{tmp}/{i}", "--no-progress", *extra]
             if reward == "stdr":
                 flags += ["--reward-checkpoint", str(args.reward_checkpoint)]
                 if args.render_size:
                     flags += ["--render-size", str(args.render_size)]
-            results[reward] = throughput(train_ppo.main(flags))
-            print(f"{reward:>6}: {results[reward]:7.1f} env-steps/s ({args.n_envs} envs, {args.steps} steps)",
+            name = reward if not extra else f"{reward} ({extra[0].removeprefix('--')})"
+            results[name] = throughput(train_ppo.main(flags))
+            print(f"{name:>32}: {results[name]:7.1f} env-steps/s ({args.n_envs} envs, {args.steps} steps)",
                   flush=True)
-    ratio = results["dense"] / results["stdr"]
+    stdr = results["stdr (encode-in-workers)"]
+    ratio = results["dense"] / stdr
     print(f"wall time per step, stdr / dense: {ratio:.2f}x (goal <= 2x)")
     return {**results, "ratio": ratio}
 

@@ -63,6 +63,7 @@ class Args:
     success_reward: str = "absorbing"  # absorbing: success pays 1/(1-gamma); once: a single 1.0
     render_size: int | None = None  # camera resolution for STDR (default: the model's input size)
     vec: str = "subproc"  # subproc | dummy
+    encode_in_workers: bool = True  # STDR on CPU with subproc: each env worker encodes its own frames
     torch_threads: int = 1  # intra-op threads in the main process (the env workers use the other cores)
     # PPO: settings that learn MetaWorld stably with normalised observations and rewards
     learning_rate: float = 3e-4
@@ -263,7 +264,7 @@ def main(argv=None) -> Path:
     spec = EnvSpec(args.env, args.task, args.horizon)
     venv, stdr = make_vec_env(spec, args.reward, n_envs=args.n_envs, seed=args.seed, checkpoint=args.reward_checkpoint,
                               device=device, gamma=args.gamma, success_reward=args.success_reward,
-                              render_size=args.render_size, vec=args.vec)
+                              render_size=args.render_size, vec=args.vec, encode_in_workers=args.encode_in_workers)
     start_steps, best = 0, -1.0
     if args.resume:
         venv = VecNormalize.load(str(run_dir / "last_vecnormalize.pkl"), venv)

@@ -17,7 +17,13 @@ from pathlib import Path
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 
 from stdr_models.online import STDRReward
-from stdr_models.wrappers import AbsorbingSuccess, CameraFrameWrapper, STDRVecEnvReward, TaskReward
+from stdr_models.wrappers import (
+    AbsorbingSuccess,
+    CameraFeatureWrapper,
+    CameraFrameWrapper,
+    STDRVecEnvReward,
+    TaskReward,
+)
 
 # reward name -> config overrides applied to the STDR checkpoint at load time
 STDR_VARIANTS: dict[str, dict] = {
@@ -82,15 +88,16 @@ def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto
     return STDRReward(model.to(config.device), num_envs)
 
 
-def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, terminate_on_success: bool):
+def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, encoder: dict | None):
     def thunk():
         import stdr_data  # noqa: F401  (headless GL set-up before MuJoCo loads in a fresh worker)
 
-        env = spec.make(terminate_on_success)
+        env = spec.make()
         if reward in ENV_REWARDS:
             env = TaskReward(env, reward)
         if camera is not None:
-            env = CameraFrameWrapper(env, camera, size)
+            env = (CameraFeatureWrapper(env, camera, size, **encoder) if encoder
+                   else CameraFrameWrapper(env, camera, size))
         return env
 
     return thunk
@@ -98,24 +105,31 @@ def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, te
 
 def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoint: str | Path | None = None,
                  device: str = "auto", gamma: float = 0.99, success_reward: str = "absorbing",
-                 render_size: int | None = None, vec: str = "subproc") -> tuple[VecEnv, STDRReward | None]:
+                 render_size: int | None = None, vec: str = "subproc",
+                 encode_in_workers: bool = True) -> tuple[VecEnv, STDRReward | None]:
     """Training envs: task env -> (camera) -> vectorised -> reward -> absorbing success -> VecMonitor.
 
-    Returns the VecEnv and the STDRReward it scores with (None for env rewards)."""
+    With SubprocVecEnv and `encode_in_workers`, each worker renders and encodes its own frames (the
+    encoder runs in parallel across workers; the main process runs only the small heads). Returns
+    the VecEnv and the STDRReward it scores with (None for env rewards)."""
     check_reward(reward)
     if success_reward not in ("absorbing", "once"):
         raise ValueError(f"success_reward must be 'absorbing' or 'once', got {success_reward!r}")
     if vec not in ("subproc", "dummy"):
         raise ValueError(f"vec must be 'subproc' or 'dummy', got {vec!r}")
     stdr = None
-    camera = size = None
+    camera = size = encoder = None
+    subproc = vec == "subproc" and n_envs > 1
     if needs_images(reward):
         if checkpoint is None:
             raise ValueError(f"--reward {reward} needs --reward-checkpoint (an STDR checkpoint folder)")
         stdr = load_stdr_reward(reward, checkpoint, device=device, num_envs=n_envs)
         camera, size = stdr.config.camera, render_size or stdr.image_size
-    fns = [_env_fn(spec, reward, camera, size, True) for _ in range(n_envs)]
-    venv: VecEnv = SubprocVecEnv(fns, start_method="spawn") if vec == "subproc" and n_envs > 1 else DummyVecEnv(fns)
+        if subproc and encode_in_workers and stdr.device.type == "cpu":
+            encoder = {"encoder": stdr.config.encoder, "pretrained": stdr.config.encoder_pretrained,
+                       "image_size": stdr.image_size}
+    fns = [_env_fn(spec, reward, camera, size, encoder) for _ in range(n_envs)]
+    venv: VecEnv = SubprocVecEnv(fns, start_method="spawn") if subproc else DummyVecEnv(fns)
     venv.seed(seed)
     if stdr is not None:
         venv = STDRVecEnvReward(venv, stdr)

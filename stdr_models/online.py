@@ -23,6 +23,15 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
+    """Frames at the model's input size (camera frames may be larger: INTER_AREA downscale)."""
+    if frames.shape[1] == size and frames.shape[2] == size:
+        return frames
+    import cv2
+
+    return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
+
+
 class STDRReward:
     def __init__(self, model: STDRRewardModel, num_envs: int = 1) -> None:
         self.model = model.eval()
@@ -57,21 +66,27 @@ class STDRReward:
     @torch.no_grad()
     def prime(self, env_ids, frames: np.ndarray) -> None:
         """Start new episodes in `env_ids` with their first (reset) frames (len(env_ids), H, W, 3)."""
+        if len(env_ids) == 0:
+            return
+        self.prime_features(env_ids, self.encode(frames))
+
+    @torch.no_grad()
+    def prime_features(self, env_ids, feats) -> None:
+        """`prime` for frames already encoded (by `encode`, here or in an env worker)."""
         ids = torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=self.device)
         if len(ids) == 0:
             return
-        feats = self._encoder(torch.from_numpy(np.ascontiguousarray(self.resize_frames(frames))))
+        feats = torch.as_tensor(np.asarray(feats), dtype=torch.float32, device=self.device)
         self._window[ids] = feats[:, None].expand(-1, self.config.window, -1)
         self._fresh[ids] = False
 
-    def resize_frames(self, frames: np.ndarray) -> np.ndarray:
-        """Frames at the model's input size (camera frames may be larger: INTER_AREA downscale)."""
-        s = self.image_size
-        if frames.shape[1] == s and frames.shape[2] == s:
-            return frames
-        import cv2
+    @torch.no_grad()
+    def encode(self, frames: np.ndarray) -> torch.Tensor:
+        """Camera frames (N, H, W, 3) uint8 -> the frozen trunk's features (N, D)."""
+        return self._encoder(torch.from_numpy(np.ascontiguousarray(self.resize_frames(frames))))
 
-        return np.stack([cv2.resize(f, (s, s), interpolation=cv2.INTER_AREA) for f in frames])
+    def resize_frames(self, frames: np.ndarray) -> np.ndarray:
+        return resize_frames(frames, self.image_size)
 
     @torch.no_grad()
     def __call__(self, frames: np.ndarray, success: np.ndarray | None = None) -> np.ndarray:
@@ -80,7 +95,16 @@ class STDRReward:
             raise ValueError(f"expected frames of shape ({self.num_envs}, H, W, 3), got {frames.shape}")
         if frames.dtype != np.uint8:
             raise ValueError(f"expected uint8 frames, got {frames.dtype}")
-        feats = self._encoder(torch.from_numpy(np.ascontiguousarray(self.resize_frames(frames))))
+        return self.score_features(self.encode(frames), success)
+
+    @torch.no_grad()
+    def score_features(self, feats, success: np.ndarray | None = None) -> np.ndarray:
+        """The same step for frames already encoded: feats (N, D) -> rewards (N,)."""
+        feats = torch.as_tensor(np.asarray(feats) if not torch.is_tensor(feats) else feats, dtype=torch.float32,
+                                device=self.device)
+        if feats.shape != (self.num_envs, self.config.feature_dim):
+            raise ValueError(f"expected features of shape ({self.num_envs}, {self.config.feature_dim}), "
+                             f"got {tuple(feats.shape)}")
         w = torch.roll(self._window, shifts=-1, dims=1)
         w[:, -1] = feats
         fresh = self._fresh

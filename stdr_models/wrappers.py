@@ -2,7 +2,9 @@
 
 - `CameraFrameWrapper` (inside each env, also inside SubprocVecEnv workers) renders the camera the
   reward model was trained on with the one tuned MuJoCo renderer and puts it in
-  `info["stdr_frame"]` after every step (and reset).
+  `info["stdr_frame"]` after every step (and reset). `CameraFeatureWrapper` also runs the frozen
+  image trunk there and sends `info["stdr_features"]` instead: with SubprocVecEnv the encoder, the
+  costly part of the reward, then runs in parallel across the env workers.
 - `STDRVecEnvReward` (an SB3 `VecEnvWrapper`) scores all envs' frames in one batch in the main
   process and replaces the rewards. With SB3's auto-reset, the frame in a finished env's info is
   its terminal frame: it is scored, then that env's window is reset.
@@ -20,6 +22,7 @@ from stable_baselines3.common.vec_env import VecEnvWrapper
 from stdr_models.online import STDRReward
 
 FRAME_KEY = "stdr_frame"
+FEATURES_KEY = "stdr_features"
 
 
 def info_success(info: dict) -> bool:
@@ -57,6 +60,40 @@ class CameraFrameWrapper(gym.Wrapper):
             self._renderer.close()
             self._renderer = None
         return super().close()
+
+
+class CameraFeatureWrapper(CameraFrameWrapper):
+    """Renders the camera and encodes it with the reward model's frozen trunk inside the env (the
+    SubprocVecEnv worker): `info["stdr_features"]` (D,) float32 instead of the frame."""
+
+    def __init__(self, env: gym.Env, camera: str, size: int, *, encoder: str, pretrained: bool,
+                 image_size: int, threads: int = 1) -> None:
+        super().__init__(env, camera, size)
+        self.encoder_args = (encoder, pretrained)
+        self.image_size, self.threads = image_size, threads
+        self._encoder = None
+
+    def _features(self) -> np.ndarray:
+        import torch
+
+        from stdr_models.encoders import FrozenEncoder
+        from stdr_models.online import resize_frames
+
+        if self._encoder is None:
+            torch.set_num_threads(self.threads)
+            self._encoder = FrozenEncoder(self.encoder_args[0], pretrained=self.encoder_args[1])
+        frame = resize_frames(self._frame()[None], self.image_size)
+        return self._encoder(torch.from_numpy(np.ascontiguousarray(frame)))[0].numpy()
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info[FEATURES_KEY] = self._features()
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info[FEATURES_KEY] = self._features()
+        return obs, reward, terminated, truncated, info
 
 
 class STDRRewardWrapper(gym.Wrapper):
@@ -98,10 +135,11 @@ class STDRVecEnvReward(VecEnvWrapper):
     def _reset_frames(self, env_ids) -> None:
         """Seed the windows of freshly reset envs with their reset frames (SB3 keeps reset infos)."""
         infos = getattr(self.venv, "reset_infos", None) or []
-        ids = [i for i in env_ids if i < len(infos) and FRAME_KEY in infos[i]]
         self.stdr.reset(env_ids)
-        if ids:
-            self.stdr.prime(ids, np.stack([infos[i].pop(FRAME_KEY) for i in ids]))
+        for key, prime in ((FEATURES_KEY, self.stdr.prime_features), (FRAME_KEY, self.stdr.prime)):
+            ids = [i for i in env_ids if i < len(infos) and key in infos[i]]
+            if ids:
+                prime(ids, np.stack([infos[i].pop(key) for i in ids]))
 
     def reset(self):
         obs = self.venv.reset()
@@ -110,14 +148,17 @@ class STDRVecEnvReward(VecEnvWrapper):
 
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
-        frames = []
+        key = FEATURES_KEY if FEATURES_KEY in infos[0] else FRAME_KEY
+        batch = []
         for i, info in enumerate(infos):
-            if FRAME_KEY not in info:
-                raise KeyError(f"env {i}: no camera frame in info: wrap each env in CameraFrameWrapper")
-            frames.append(info.pop(FRAME_KEY))  # the terminal frame for a finished env (SB3 auto-reset)
+            if key not in info:
+                raise KeyError(f"env {i}: no {key!r} in info: wrap each env in CameraFrameWrapper "
+                               "(or CameraFeatureWrapper, the same for all envs)")
+            batch.append(info.pop(key))  # the terminal frame for a finished env (SB3 auto-reset)
             info["env_reward"] = float(rewards[i])
         success = np.array([info_success(info) for info in infos])
-        stdr = self.stdr(np.stack(frames), success)
+        batch = np.stack(batch)
+        stdr = self.stdr.score_features(batch, success) if key == FEATURES_KEY else self.stdr(batch, success)
         if dones.any():
             self._reset_frames(np.flatnonzero(dones).tolist())
         return obs, stdr.astype(np.float32), dones, infos

@@ -61,3 +61,28 @@ def test_vec_wrapper_under_auto_reset(tiny_model, vec):
             assert not torch.allclose(w[1], w[1, :1].expand_as(w[1])), "env 1 keeps its history"
     assert done_seen
     env.close()
+
+
+def test_encoding_in_the_workers_gives_the_same_rewards(tiny_model):
+    """SubprocVecEnv workers that render and encode (CameraFeatureWrapper) score exactly like frames
+    sent to the main process, auto-resets included."""
+    from stdr_models.envs import EnvSpec, make_vec_env
+    from stdr_models.wrappers import FEATURES_KEY
+
+    spec = EnvSpec("metaworld", "pick-place-v3", horizon=6)
+    runs = {}
+    for encode in (False, True):
+        venv, stdr = make_vec_env(spec, "stdr", n_envs=2, seed=5, checkpoint=tiny_model[0], device="cpu",
+                                  encode_in_workers=encode)
+        venv.reset()
+        rng = np.random.default_rng(0)
+        out = []
+        for _ in range(9):
+            _, rewards, dones, infos = venv.step(rng.uniform(-1, 1, (2, 4)).astype(np.float32))
+            assert all(FEATURES_KEY not in i and FRAME_KEY not in i for i in infos)
+            out.append((rewards.copy(), dones.copy(), stdr.last.stage.numpy().copy()))
+        venv.close()
+        runs[encode] = out
+    for (r0, d0, s0), (r1, d1, s1) in zip(runs[False], runs[True], strict=True):
+        assert (d0 == d1).all() and (s0 == s1).all()
+        np.testing.assert_allclose(r0, r1, atol=1e-5)
