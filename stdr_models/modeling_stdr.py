@@ -172,6 +172,20 @@ class STDRRewardModel(PreTrainedRewardModel):
         b, length, d = window_n.shape
         return window_n.view(b, length, self.config.proj_dim, d // self.config.proj_dim).mean(-1).flatten(1)
 
+    def vae_loss(self, window_n: Tensor, negatives_n: Tensor | None = None) -> Tensor:
+        """Reconstruction + beta*KL on expert windows; a hinge pushes negative windows' error above
+        the margin (normalised windows)."""
+        cfg = self.config
+        x = self.vae_input(window_n)
+        recon, mu, logvar = self.vae(x)
+        kl = -0.5 * torch.mean(1 + logvar - mu**2 - logvar.exp())
+        loss = F.mse_loss(recon, x) + cfg.vae_beta * kl
+        if negatives_n is not None:
+            n = self.vae_input(negatives_n)
+            nrec, _, _ = self.vae(n)
+            loss = loss + F.relu(cfg.vae_negative_margin - ((nrec - n) ** 2).mean(-1)).mean()
+        return loss
+
     def vae_error(self, window_n: Tensor) -> Tensor:
         x = self.vae_input(window_n)
         recon, _, _ = self.vae(x)
@@ -259,13 +273,17 @@ class STDRRewardModel(PreTrainedRewardModel):
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Training loss on a LeRobot batch (window of frames + `stage_index`, `grasp` labels): the
-        discriminator's cross-entropy and the grasp gate's BCE; the progress losses need whole
-        trajectories and are trained by recipes.train_reward."""
+        discriminator's cross-entropy, the VAE's reconstruction + KL on the batch's windows (LeRobot
+        batches are taken as expert demos; the negatives' hinge needs our random rollouts) and the
+        grasp gate's BCE. The progress losses need whole trajectories (ranking, isotonic, rewound
+        clips) and are trained by recipes.train_reward, which also calibrates δ and the database."""
         feats = self._batch_window(batch)
         wn = self.normalise(feats)
         y = batch["stage_index"].reshape(-1).long()
-        loss = F.cross_entropy(self.discriminator(wn), y)
-        logs = {"stage_ce": float(loss)}
+        ce = F.cross_entropy(self.discriminator(wn), y)
+        vae = self.vae_loss(wn)
+        loss = ce + vae
+        logs = {"stage_ce": float(ce), "vae": float(vae)}
         if "grasp" in batch:
             logits = self.grasp(wn[:, -1]).squeeze(-1)
             g = F.binary_cross_entropy_with_logits(logits, batch["grasp"].reshape(-1).float())

@@ -130,15 +130,10 @@ def train_stdr(cfg: STDRConfig, episodes: list[EpisodeData], *, device: str = "c
             ce = F.cross_entropy(model.discriminator(xs), ys)
             loss, logs["ce"] = loss + ce, ce.item()
         # VAE
-        vin = model.vae_input(xb)
-        recon, mu, logvar = model.vae(vin)
-        kl = -0.5 * torch.mean(1 + logvar - mu**2 - logvar.exp())
-        vae = F.mse_loss(recon, vin) + cfg.vae_beta * kl
+        negatives = None
         if XN is not None:
-            nidx = torch.from_numpy(rng.integers(0, len(XN), max(1, cfg.batch_size // 4)))
-            nin = model.vae_input(XN[nidx].to(device))
-            nrec, _, _ = model.vae(nin)
-            vae = vae + F.relu(cfg.vae_negative_margin - ((nrec - nin) ** 2).mean(-1)).mean()
+            negatives = XN[torch.from_numpy(rng.integers(0, len(XN), max(1, cfg.batch_size // 4)))].to(device)
+        vae = model.vae_loss(xb, negatives)
         loss, logs["vae"] = loss + vae, vae.item()
         # grasp gate
         if G is not None:

@@ -186,3 +186,32 @@ def test_lerobot_processors_resize_for_the_model(tiny_model, pick_place_dataset)
     img = out["observation.images.corner"]
     assert img.shape == (1, 3, 48, 48)
     assert float(img.min()) >= 0.0 and float(img.max()) <= 1.0
+
+
+def test_forward_trains_on_lerobot_batches(tiny_model, pick_place_dataset):
+    """`forward(batch) -> (loss, logs)` as LeRobot training loops call it: a few optimiser steps on
+    real dataset windows lower the loss, and the heads get gradients (the trunk stays frozen)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    path, *_ = tiny_model
+    model = STDRRewardModel.from_pretrained(path)
+    cfg = model.config
+    deltas = {"observation.images.corner": [i / 80 for i in cfg.observation_delta_indices]}
+    ds = LeRobotDataset("x", root=pick_place_dataset, delta_timestamps=deltas)
+    items = [ds[i] for i in (0, 15, 30, 45)]
+    keys = {"observation.images.corner": "observation.images.corner", "stage_index": "truth.stage_index",
+            "grasp": "truth.grasp"}  # an unannotated dataset: truth as the labels
+    batch = {k: torch.stack([it[src] for it in items]) for k, src in keys.items()}
+    model.train()
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    losses = []
+    for _ in range(5):
+        loss, logs = model(batch)
+        assert set(logs) == {"stage_ce", "vae", "grasp_bce"} and torch.isfinite(loss)
+        opt.zero_grad()
+        loss.backward()
+        assert next(model.discriminator.parameters()).grad is not None
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < losses[0]
+    assert all(p.grad is None for p in model.encoder().parameters())
