@@ -46,8 +46,8 @@ CSV_FIELDS = ("steps", "wall_time_s", "env_steps_per_s", "eval_success_rate", "e
 class Args:
     env: str = "metaworld"  # platform
     task: str = "drawer-open-v3"
-    reward: str = "stdr"  # stdr | stdr-stage-only | stdr-progress-only | stdr-no-grasp | sparse | dense
-    reward_checkpoint: Path | None = None  # STDR checkpoint folder (STDR rewards only)
+    reward: str = "stdr"  # stdr | stdr-stage-only | stdr-progress-only | stdr-no-grasp | sparse | dense | vip | liv
+    reward_checkpoint: Path | None = None  # STDR (or VIP/LIV, recipes.train_goal_reward) checkpoint folder
     config: str | None = None  # a budget preset: cpu-small | paper
     seed: int = 0
     total_steps: int = 100_000  # environment steps (over all envs)
@@ -160,9 +160,10 @@ def make_callback(args: Args, spec, venv, stdr, run_dir: Path, start_steps: int,
             self.ood: list[float] = []
 
         def _on_step(self) -> bool:
-            if stdr is not None and stdr.last is not None:
-                self.stages.append(float(stdr.last.stage.float().mean()))
-                self.ood.append(float((stdr.last.vae_error > stdr.config.delta).float().mean()))
+            last = getattr(stdr, "last", None)  # STDR's last output (the VIP/LIV baselines have none)
+            if last is not None:
+                self.stages.append(float(last.stage.float().mean()))
+                self.ood.append(float((last.vae_error > stdr.config.delta).float().mean()))
             if self.num_timesteps >= self.next_eval:
                 self.next_eval += args.eval_every
                 self.write_row()

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 
+from stdr_models.goal_reward import GoalReward
 from stdr_models.online import STDRReward
 from stdr_models.wrappers import (
     AbsorbingSuccess,
@@ -33,7 +34,8 @@ STDR_VARIANTS: dict[str, dict] = {
     "stdr-progress-only": {},  # needs a checkpoint trained without the discriminator (checked below)
 }
 ENV_REWARDS = ("sparse", "dense")
-REWARDS = (*STDR_VARIANTS, *ENV_REWARDS)
+GOAL_REWARDS = ("vip", "liv")  # baselines (stdr_models.goal_reward), checkpoints from recipes.train_goal_reward
+REWARDS = (*STDR_VARIANTS, *ENV_REWARDS, *GOAL_REWARDS)
 PLATFORMS = ("metaworld",)
 
 
@@ -44,7 +46,7 @@ def check_reward(reward: str) -> str:
 
 
 def needs_images(reward: str) -> bool:
-    return check_reward(reward) in STDR_VARIANTS
+    return check_reward(reward) not in ENV_REWARDS
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,16 @@ def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto
     return STDRReward(model.to(config.device), num_envs)
 
 
+def load_goal_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1):
+    """A VIP/LIV checkpoint as the online reward; its method must be the one asked for."""
+    from stdr_models.goal_reward import GoalReward
+
+    goal = GoalReward.from_pretrained(checkpoint, device=device, num_envs=num_envs)
+    if goal.config.method != reward:
+        raise ValueError(f"{checkpoint} is a {goal.config.method} reward, not {reward}")
+    return goal
+
+
 def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, encoder: dict | None):
     def thunk():
         import stdr_data  # noqa: F401  (headless GL set-up before MuJoCo loads in a fresh worker)
@@ -106,7 +118,7 @@ def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, en
 def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoint: str | Path | None = None,
                  device: str = "auto", gamma: float = 0.99, success_reward: str = "absorbing",
                  render_size: int | None = None, vec: str = "subproc",
-                 encode_in_workers: bool = True) -> tuple[VecEnv, STDRReward | None]:
+                 encode_in_workers: bool = True) -> tuple[VecEnv, STDRReward | GoalReward | None]:
     """Training envs: task env -> (camera) -> vectorised -> reward -> absorbing success -> VecMonitor.
 
     With SubprocVecEnv and `encode_in_workers`, each worker renders and encodes its own frames (the
@@ -122,10 +134,13 @@ def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoi
     subproc = vec == "subproc" and n_envs > 1
     if needs_images(reward):
         if checkpoint is None:
-            raise ValueError(f"--reward {reward} needs --reward-checkpoint (an STDR checkpoint folder)")
-        stdr = load_stdr_reward(reward, checkpoint, device=device, num_envs=n_envs)
+            raise ValueError(f"--reward {reward} needs --reward-checkpoint (a {reward} checkpoint folder)")
+        if reward in GOAL_REWARDS:
+            stdr = load_goal_reward(reward, checkpoint, device=device, num_envs=n_envs)
+        else:
+            stdr = load_stdr_reward(reward, checkpoint, device=device, num_envs=n_envs)
         camera, size = stdr.config.camera, render_size or stdr.image_size
-        if subproc and encode_in_workers and stdr.device.type == "cpu":
+        if reward in STDR_VARIANTS and subproc and encode_in_workers and stdr.device.type == "cpu":
             encoder = {"encoder": stdr.config.encoder, "pretrained": stdr.config.encoder_pretrained,
                        "image_size": stdr.image_size}
     fns = [_env_fn(spec, reward, camera, size, encoder) for _ in range(n_envs)]

@@ -124,7 +124,8 @@ class STDRRewardWrapper(gym.Wrapper):
 
 
 class STDRVecEnvReward(VecEnvWrapper):
-    """SB3 vectorised env whose rewards are STDR's, batched over the envs."""
+    """SB3 vectorised env whose rewards are STDR's, batched over the envs (any reward with the same
+    online interface works: reset / prime / __call__(frames, success), e.g. the VIP/LIV baselines)."""
 
     def __init__(self, venv, reward: STDRReward) -> None:
         super().__init__(venv)
@@ -136,10 +137,10 @@ class STDRVecEnvReward(VecEnvWrapper):
         """Seed the windows of freshly reset envs with their reset frames (SB3 keeps reset infos)."""
         infos = getattr(self.venv, "reset_infos", None) or []
         self.stdr.reset(env_ids)
-        for key, prime in ((FEATURES_KEY, self.stdr.prime_features), (FRAME_KEY, self.stdr.prime)):
+        for key, prime in ((FEATURES_KEY, "prime_features"), (FRAME_KEY, "prime")):
             ids = [i for i in env_ids if i < len(infos) and key in infos[i]]
             if ids:
-                prime(ids, np.stack([infos[i].pop(key) for i in ids]))
+                getattr(self.stdr, prime)(ids, np.stack([infos[i].pop(key) for i in ids]))
 
     def reset(self):
         obs = self.venv.reset()
