@@ -124,14 +124,15 @@ def load_args(run_dir: Path) -> Args:
     return Args(**d)
 
 
-def evaluate(model, obs_rms, spec, episodes: int, clip_obs: float, epsilon: float) -> tuple[float, float]:
-    """Deterministic episodes on the fixed evaluation configurations: (success rate, mean length)."""
+def evaluate(model, obs_rms, spec, episodes: int, clip_obs: float, epsilon: float,
+             seed: int = EVAL_SEED) -> tuple[float, float]:
+    """Deterministic episodes on fixed initial configurations (seeds seed + i): (success rate, mean length)."""
     if episodes == 0:
         return float("nan"), float("nan")
     env = spec.make()
     successes, lengths = [], []
     for i in range(episodes):
-        obs, _ = env.reset(seed=EVAL_SEED + i)
+        obs, _ = env.reset(seed=seed + i)
         done, t, success = False, 0, False
         while not done:
             x = np.clip((obs - obs_rms.mean) / np.sqrt(obs_rms.var + epsilon), -clip_obs, clip_obs)

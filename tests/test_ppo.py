@@ -155,3 +155,19 @@ def test_plot_curves_on_recipe_csvs(tmp_path):
     assert "| drawer-open-v3 | Human-Dense | 2 | 3000 | 0.80 ± 0.10 | 0.80 ± 0.10 |" in md
     with pytest.raises(SystemExit, match="no run folders"):
         plot_curves.main([str(tmp_path / "empty")])
+
+
+def test_eval_policy_and_table(tmp_path):
+    from recipes import eval_policy, table
+
+    for seed in (0, 1):
+        train_ppo.main([*TINY, "--reward", "dense", "--vec", "dummy", "--seed", str(seed), "--out", str(tmp_path)])
+    result = eval_policy.main([str(tmp_path / "pick-place-v3" / "dense" / "seed0"), "--episodes", "2"])
+    assert result["episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0 and result["steps"] in (128, 256)
+    assert (tmp_path / "pick-place-v3" / "dense" / "seed0" / "policy_eval_best.json").exists()
+    rows = table.main([str(tmp_path), "--evaluate", "--episodes", "2", "--out", str(tmp_path / "t1")])
+    assert [(r["method"], r["task"], r["seeds"]) for r in rows] == [("dense", "pick-place-v3", 2)]
+    md = (tmp_path / "t1.md").read_text()
+    assert "| Human-Dense |" in md and "(n=2)" in md
+    with pytest.raises(SystemExit, match="no policy_eval_last.json"):
+        table.main([str(tmp_path), "--checkpoint", "last"])
