@@ -19,9 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-REWARD_ORDER = ("stdr", "stdr-stage-only", "stdr-progress-only", "stdr-no-grasp", "dense", "sparse", "vip", "liv")
+REWARD_ORDER = ("stdr", "stdr-stage-only", "stdr-progress-only", "stdr-no-grasp", "dense", "sparse", "vip", "liv",
+                "dp")
 LABELS = {"stdr": "STDR", "dense": "Human-Dense", "sparse": "Sparse", "stdr-stage-only": "Stage-Only",
-          "stdr-progress-only": "Progress-Only", "stdr-no-grasp": "STDR w/o grasp gate", "vip": "VIP", "liv": "LIV"}
+          "stdr-progress-only": "Progress-Only", "stdr-no-grasp": "STDR w/o grasp gate", "vip": "VIP", "liv": "LIV",
+          "dp": "Diffusion Policy"}
 
 
 @dataclass
