@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import types
 import typing
 from pathlib import Path
 
@@ -16,9 +17,8 @@ def parse_dataclass[T](cls: type[T], argv: list[str] | None = None, description:
         flag = f"--{f.name.replace('_', '-')}"
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         kind = hints[f.name]
-        args = [a for a in typing.get_args(kind) if a is not type(None)]
-        if args:
-            kind = args[0]
+        if typing.get_origin(kind) in (typing.Union, types.UnionType):  # `X | None` takes X
+            kind = next(a for a in typing.get_args(kind) if a is not type(None))
         if kind is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
         elif typing.get_origin(kind) is list:

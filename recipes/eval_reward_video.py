@@ -1,0 +1,158 @@
+"""Reward vs frame on real videos for STDR, VIP and LIV (the paper's Fig. 4).
+
+    python -m recipes.eval_reward_video --checkpoint checkpoints/droid --videos ../shared/data/droid \\
+        --vip checkpoints/vip-droid --liv checkpoints/liv-droid --clips open_00.mp4 open_01.mp4 --out results/real_video
+
+Successful clips (the folder's clips; `--clips` picks the held-out ones, so the reward models can be
+trained on the others) are drawn as mean ± std over normalised time; failure clips one by one.
+Real failures do not come with the data, so they are built from each successful clip:
+- truncated: only its first `--truncate` fraction (the task is never completed);
+- reversed: played backwards (the task is undone);
+- mismatched (LIV with a text goal only): the clip scored against another clip's instruction.
+Rewards are per frame from each method's online API, without any success signal; VIP's is the
+value -||φ(o_t) - φ(g)|| (its reward is that value's change). Every method's curves are min-max
+normalised over all its clips so the methods share an axis. Writes reward_video.png and
+reward_video.json (final normalised reward on successes vs failures, value-order correlation).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class Args:
+    checkpoint: Path | None = None  # STDR checkpoint
+    videos: Path = Path("../shared/data/droid")
+    index: Path | None = None  # default: <videos>/index.json
+    clips: list[str] = field(default_factory=list)  # clip files to evaluate (default: all)
+    vip: Path | None = None  # goal-reward checkpoints from recipes.train_goal_reward
+    liv: Path | None = None
+    truncate: float = 0.5
+    out: Path = Path("results/real_video")
+    device: str = "auto"
+
+
+def stdr_curve(reward, frames: np.ndarray) -> np.ndarray:
+    reward.reset()
+    reward.prime([0], frames[:1])
+    return np.array([reward(f[None])[0] for f in frames])
+
+
+def goal_curve(reward, frames: np.ndarray) -> np.ndarray:
+    """VIP: the value -||φ(o) - φ(g)||; LIV: cos(φ(o), φ(g))."""
+    import torch
+
+    m = reward.model
+    emb = torch.cat([m.embed(frames[i : i + 16]) for i in range(0, len(frames), 16)])
+    if m.config.method == "vip":
+        return (-torch.linalg.norm(emb - m.goal[None], dim=-1)).numpy()
+    return torch.nn.functional.cosine_similarity(emb, m.goal[None], dim=-1).numpy()
+
+
+def text_goal_curve(reward, frames: np.ndarray, instruction: str) -> np.ndarray:
+    import torch
+
+    m = reward.model
+    with torch.no_grad():
+        g = m.head(m.encoder.encode_text([instruction]))[0]
+    emb = torch.cat([m.embed(frames[i : i + 16]) for i in range(0, len(frames), 16)])
+    return torch.nn.functional.cosine_similarity(emb, g[None], dim=-1).numpy()
+
+
+def spearman(y: np.ndarray) -> float:
+    from scipy.stats import spearmanr
+
+    return float(spearmanr(np.arange(len(y)), y).statistic) if len(y) > 2 and np.ptp(y) > 0 else 0.0
+
+
+def resample(y: np.ndarray, n: int = 100) -> np.ndarray:
+    return np.interp(np.linspace(0, 1, n), np.linspace(0, 1, len(y)), y)
+
+
+def main(argv=None) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stdr_data.dataclass_cli import parse_dataclass
+    from stdr_data.sources.video import decode, find_clips
+    from stdr_models.goal_reward import GoalReward
+    from stdr_models.online import STDRReward
+
+    args = parse_dataclass(Args, argv, __doc__)
+    clips = find_clips(args.videos, args.index or args.videos / "index.json", None)
+    if args.clips:
+        unknown = set(args.clips) - {c.path.name for c in clips}
+        if unknown:
+            raise SystemExit(f"{args.videos}: no clips {sorted(unknown)} in the index")
+        clips = [c for c in clips if c.path.name in args.clips]
+    methods: dict = {}
+    if args.checkpoint:
+        methods["STDR"] = STDRReward.from_pretrained(args.checkpoint, device=args.device)
+    for name, path in (("VIP", args.vip), ("LIV", args.liv)):
+        if path:
+            methods[name] = GoalReward.from_pretrained(path, device=args.device)
+    if not methods:
+        raise SystemExit("nothing to evaluate: give --checkpoint and/or --vip / --liv")
+    curves: dict[str, dict[str, list]] = {m: {"success": [], "failure": []} for m in methods}
+    for clip in clips:
+        for name, reward in methods.items():
+            frames = decode(clip.path, reward.image_size)
+            score = (lambda f, r=reward: stdr_curve(r, f)) if name == "STDR" else (lambda f, r=reward: goal_curve(r, f))
+            cut = max(2, int(len(frames) * args.truncate))
+            curves[name]["success"].append((clip.path.name, score(frames)))
+            curves[name]["failure"].append((f"{clip.path.name} truncated", score(frames[:cut])))
+            curves[name]["failure"].append((f"{clip.path.name} reversed", score(frames[::-1].copy())))
+            if name == "LIV" and reward.config.goal == "text" and len(clips) > 1:
+                other = next(c for c in clips if c.instruction != clip.instruction)
+                curves[name]["failure"].append((f"{clip.path.name} mismatched",
+                                                text_goal_curve(reward, frames, other.instruction)))
+    summary = {}
+    fig, axes = plt.subplots(len(methods), 2, figsize=(10, 3.2 * len(methods)), squeeze=False)
+    for row, name in enumerate(methods):
+        allv = np.concatenate([y for kind in curves[name].values() for _, y in kind])
+        lo, hi = float(allv.min()), float(allv.max())
+
+        def norm(y, lo=lo, hi=hi):
+            return (y - lo) / (hi - lo) if hi > lo else np.zeros_like(y)
+
+        succ = np.stack([resample(norm(y)) for _, y in curves[name]["success"]])
+        t = np.linspace(0, 1, succ.shape[1])
+        ax = axes[row, 0]
+        ax.plot(t, succ.mean(0), color="tab:blue")
+        ax.fill_between(t, succ.mean(0) - succ.std(0), succ.mean(0) + succ.std(0), color="tab:blue", alpha=0.25)
+        ax.set_title(f"{name}: successful clips (n={len(succ)})")
+        ax = axes[row, 1]
+        for label, y in curves[name]["failure"]:
+            ax.plot(np.linspace(0, 1, len(y)), norm(y), lw=1, label=label)
+        ax.set_title(f"{name}: failure clips")
+        ax.legend(fontsize=6)
+        for ax in axes[row]:
+            ax.set_xlabel("normalised time")
+            ax.set_ylabel("normalised reward")
+            ax.set_ylim(-0.05, 1.05)
+        summary[name] = {
+            "final_success_mean": float(np.mean([norm(y)[-1] for _, y in curves[name]["success"]])),
+            "final_failure_mean": float(np.mean([norm(y)[-1] for _, y in curves[name]["failure"]])),
+            "voc_success_mean": float(np.mean([spearman(y) for _, y in curves[name]["success"]])),
+            "voc_failure_mean": float(np.mean([spearman(y) for _, y in curves[name]["failure"]])),
+            "clips": [c for c, _ in curves[name]["success"]],
+        }
+    fig.tight_layout()
+    args.out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out / "reward_video.png", dpi=110)
+    plt.close(fig)
+    (args.out / "reward_video.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {args.out / 'reward_video.png'} and {args.out / 'reward_video.json'}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
