@@ -283,10 +283,10 @@ class STDRRewardModel(PreTrainedRewardModel):
         ce = F.cross_entropy(self.discriminator(wn), y)
         vae = self.vae_loss(wn)
         loss = ce + vae
-        logs = {"stage_ce": float(ce), "vae": float(vae)}
+        logs = {"stage_ce": ce.item(), "vae": vae.item()}
         if "grasp" in batch:
             logits = self.grasp(wn[:, -1]).squeeze(-1)
             g = F.binary_cross_entropy_with_logits(logits, batch["grasp"].reshape(-1).float())
             loss = loss + g
-            logs["grasp_bce"] = float(g)
+            logs["grasp_bce"] = g.item()
         return loss, logs

@@ -90,21 +90,23 @@ def test_ctrl_c_on_the_cli_keeps_finished_episodes(tmp_path):
     """Ctrl-C as a terminal sends it (SIGINT to the whole process group, background writer included):
     exit 130, no dataset at the output path, and --resume completes it."""
     out = tmp_path / "ds"
-    args = [sys.executable, "-m", "stdr_data.cli", "convert", "metaworld", "--task", TASK, "--episodes", "4",
+    # 8 episodes: Ctrl-C comes after the second, leaving a window of six even on a crowded machine
+    args = [sys.executable, "-m", "stdr_data.cli", "convert", "metaworld", "--task", TASK, "--episodes", "8",
             "--negatives", "0", "--size", "32", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     journal = _staging(out) / "episodes"
     deadline = time.time() + 120
-    while time.time() < deadline and not list(journal.glob("expert_0001.json")):
-        time.sleep(0.1)
+    while time.time() < deadline and not list(journal.glob("expert_0001.json")) and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the conversion finished before Ctrl-C could be sent"
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "--resume" in err and not out.exists()
-    assert cli_main(["convert", "metaworld", "--task", TASK, "--episodes", "4", "--negatives", "0",
+    assert cli_main(["convert", "metaworld", "--task", TASK, "--episodes", "8", "--negatives", "0",
                      "--size", "32", "--out", str(out), "--no-progress", "--resume"]) == 0
-    assert LeRobotDataset("x", root=out).num_episodes == 4
+    assert LeRobotDataset("x", root=out).num_episodes == 8
 
 
 @pytest.mark.parametrize(
