@@ -90,10 +90,8 @@ def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto
     return STDRReward(model.to(config.device), num_envs)
 
 
-def load_goal_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1):
+def load_goal_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1) -> GoalReward:
     """A VIP/LIV checkpoint as the online reward; its method must be the one asked for."""
-    from stdr_models.goal_reward import GoalReward
-
     goal = GoalReward.from_pretrained(checkpoint, device=device, num_envs=num_envs)
     if goal.config.method != reward:
         raise ValueError(f"{checkpoint} is a {goal.config.method} reward, not {reward}")
@@ -123,7 +121,7 @@ def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoi
 
     With SubprocVecEnv and `encode_in_workers`, each worker renders and encodes its own frames (the
     encoder runs in parallel across workers; the main process runs only the small heads). Returns
-    the VecEnv and the STDRReward it scores with (None for env rewards)."""
+    the VecEnv and the learned reward it scores with (STDR or VIP/LIV; None for env rewards)."""
     check_reward(reward)
     if success_reward not in ("absorbing", "once"):
         raise ValueError(f"success_reward must be 'absorbing' or 'once', got {success_reward!r}")
