@@ -123,6 +123,8 @@ def plot(groups: dict[tuple[str, str], list[Run]], path: Path, metric: str) -> N
         ax.set_title(task)
         ax.set_xlabel("environment steps")
         ax.set_ylabel(metric.replace("_", " "))
+        if "success" in metric:
+            ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     for ax in list(axes.flat)[len(tasks):]:
