@@ -66,13 +66,25 @@ def main(argv=None) -> list[dict]:
     args = parse_dataclass(Args, argv, __doc__)
     if args.evaluate:
         from recipes.eval_policy import evaluate_run
+        from recipes.train_ppo import read_eval_csv
 
         for cfg in sorted(args.runs.rglob("config.json")):
             run = cfg.parent
-            if (run / f"{args.checkpoint}.zip").exists() and not (run / f"policy_eval_{args.checkpoint}.json").exists():
-                result = evaluate_run(run, args.checkpoint, args.episodes)
-                (run / f"policy_eval_{args.checkpoint}.json").write_text(json.dumps(result, indent=2) + "\n")
-                print(f"{run}: success {result['success_rate']:.2f}", flush=True)
+            ckpt, result_path = run / f"{args.checkpoint}.zip", run / f"policy_eval_{args.checkpoint}.json"
+            if not ckpt.exists():
+                continue
+            rows = read_eval_csv(run / "eval.csv")
+            if not rows or rows[-1]["steps"] < json.loads(cfg.read_text())["total_steps"]:
+                print(f"{run}: not finished, left out", flush=True)
+                result_path.unlink(missing_ok=True)
+                continue
+            if result_path.exists():
+                old = json.loads(result_path.read_text())
+                if old["episodes"] == args.episodes and result_path.stat().st_mtime >= ckpt.stat().st_mtime:
+                    continue  # up to date
+            result = evaluate_run(run, args.checkpoint, args.episodes)
+            result_path.write_text(json.dumps(result, indent=2) + "\n")
+            print(f"{run}: success {result['success_rate']:.2f}", flush=True)
     cells = gather(args.runs, args.checkpoint)
     if not cells:
         raise SystemExit(f"{args.runs}: no policy_eval_{args.checkpoint}.json found (run recipes.eval_policy, "
