@@ -31,6 +31,7 @@ class Args:
     runs: Path = Path("runs")  # folder searched recursively for run folders (config.json + eval.csv)
     out: Path | None = None  # default: the runs folder
     metric: str = "eval_success_rate"
+    finished_only: bool = False  # leave out runs still short of their total_steps (e.g. still training)
 
 
 @dataclass
@@ -41,6 +42,7 @@ class Run:
     steps: np.ndarray
     values: np.ndarray
     path: Path
+    finished: bool
 
 
 def find_runs(root: Path, metric: str = "eval_success_rate") -> list[Run]:
@@ -58,7 +60,8 @@ def find_runs(root: Path, metric: str = "eval_success_rate") -> list[Run]:
             raise KeyError(f"{csv_path}: no column {metric!r} (columns: {', '.join(rows[0])})")
         steps = np.array([float(r["steps"]) for r in rows])
         values = np.array([float(r[metric]) for r in rows])
-        runs.append(Run(cfg["task"], cfg["reward"], int(cfg["seed"]), steps, values, csv_path.parent))
+        runs.append(Run(cfg["task"], cfg["reward"], int(cfg["seed"]), steps, values, csv_path.parent,
+                        bool(steps[-1] >= cfg["total_steps"])))
     return runs
 
 
@@ -144,6 +147,8 @@ def main(argv=None) -> list[dict]:
         argv = ["--runs", *argv]
     args = parse_dataclass(Args, argv, __doc__)
     runs = find_runs(args.runs, args.metric)
+    if args.finished_only:
+        runs = [r for r in runs if r.finished]
     if not runs:
         raise SystemExit(f"{args.runs}: no run folders (config.json + eval.csv) found")
     out = args.out or args.runs
