@@ -93,8 +93,10 @@ def test_ctrl_c_on_the_cli_keeps_finished_episodes(tmp_path):
     # 8 episodes: Ctrl-C comes after the second, leaving a window of six even on a crowded machine
     args = [sys.executable, "-m", "stdr_data.cli", "convert", "metaworld", "--task", TASK, "--episodes", "8",
             "--negatives", "0", "--size", "32", "--out", str(out), "--no-progress"]
+    # SIGINT back to its default in the child: a shell's background jobs (`cmd &`, as CI runners may
+    # launch the suite) inherit SIGINT ignored, and a Python started that way never sees Ctrl-C.
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     journal = _staging(out) / "episodes"
     deadline = time.time() + 120
     while time.time() < deadline and not list(journal.glob("expert_0001.json")) and proc.poll() is None:
