@@ -7,6 +7,9 @@ DEMO_OUT       ?= outputs/demo/$(DEMO_TASK)
 DEMO_ANNOTATOR ?= changepoint
 PY := .venv/bin/python
 
+setup:
+	@scripts/setup.sh
+
 # The reward-model pipeline for one task at small sizes (about 10 minutes on 2 CPU cores):
 # convert -> annotate -> train reward -> evaluate it on held-out episodes -> short PPO run with it
 # -> learning-curve PNG + table and a Rerun recording of reward curves.
