@@ -171,3 +171,18 @@ def test_eval_policy_and_table(tmp_path):
     assert "| Human-Dense |" in md and "(n=2)" in md
     with pytest.raises(SystemExit, match="no policy_eval_last.json"):
         table.main([str(tmp_path), "--checkpoint", "last"])
+
+
+def test_diagnose_reward_on_the_policys_rollouts(tiny_model, tmp_path):
+    from recipes import diagnose_reward
+
+    run = train_ppo.main([*TINY, "--reward", "stdr", "--reward-checkpoint", str(tiny_model[0]), "--vec", "dummy",
+                          "--out", str(tmp_path)])
+    rows = diagnose_reward.main([str(run), "--episodes", "1"])
+    r = rows[0]
+    assert r["length"] == 20 and 0.0 <= r["reset_by_vae"] <= r["past_stage0"] <= 1.0
+    assert 0.0 <= r["stdr_mean"] <= r["stdr_max"] <= 1.0 and 0.0 <= r["shaped_max"] <= 1.0
+    assert (run / "diagnose_last.json").exists()
+    dense = train_ppo.main([*TINY, "--reward", "dense", "--vec", "dummy", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="STDR rewards"):
+        diagnose_reward.main([str(dense)])

@@ -1,0 +1,96 @@
+"""The STDR reward on a trained policy's own rollouts, beside the env's shaped reward: reward hacking
+and OOD resets show up here.
+
+    python -m recipes.diagnose_reward runs/button-press-v3/stdr/seed1 --episodes 3
+
+Replays the run's policy (deterministic, evaluation configurations), renders the reward model's
+camera and prints per episode: success, length, the share of frames the discriminator puts past
+stage 0 and how many of those the VAE gate resets, the STDR reward's mean and max (without the
+success override) and the env's shaped reward / its scale. A high STDR reward on episodes that
+neither succeed nor score on the shaped reward is the reward being exploited. Writes
+diagnose_<checkpoint>.json in the run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class Args:
+    run: Path = Path("runs/button-press-v3/stdr/seed0")  # a recipes.train_ppo run with an STDR reward
+    checkpoint: str = "last"  # last | best
+    episodes: int = 3
+    seed: int = 10_000  # the training-time evaluation configurations
+    device: str = "cpu"
+
+
+def diagnose(run: Path, checkpoint: str = "last", episodes: int = 3, seed: int = 10_000,
+             device: str = "cpu") -> list[dict]:
+    from stable_baselines3 import PPO
+
+    from recipes.train_ppo import load_args
+    from stdr_models.envs import STDR_VARIANTS, EnvSpec, load_stdr_reward
+    from stdr_models.wrappers import FRAME_KEY, CameraFrameWrapper
+
+    args = load_args(run)
+    if args.reward not in STDR_VARIANTS or args.reward_checkpoint is None:
+        raise SystemExit(f"{run}: a {args.reward} run; diagnose_reward looks at STDR rewards")
+    model = PPO.load(run / f"{checkpoint}.zip", device=device)
+    with (run / f"{checkpoint}_vecnormalize.pkl").open("rb") as f:
+        norm = pickle.load(f)
+    reward = load_stdr_reward(args.reward, args.reward_checkpoint, device=device)
+    base = EnvSpec(args.env, args.task, args.horizon).make()
+    scale = float(getattr(base, "reward_scale", 1.0))
+    env = CameraFrameWrapper(base, reward.config.camera, args.render_size or reward.image_size)
+    out = []
+    for i in range(episodes):
+        obs, info = env.reset(seed=seed + i)
+        reward.reset()
+        reward.prime([0], info[FRAME_KEY][None])
+        raw, gated, stdr, shaped, success, done = [], [], [], [], False, False
+        while not done:
+            x = np.clip((obs - norm.obs_rms.mean) / np.sqrt(norm.obs_rms.var + norm.epsilon), -norm.clip_obs,
+                        norm.clip_obs)
+            action, _ = model.predict(x.astype(np.float32), deterministic=True)
+            obs, r, terminated, truncated, info = env.step(action)
+            stdr.append(float(reward(info[FRAME_KEY][None])[0]))
+            raw.append(int(reward.last.raw_stage[0]))
+            gated.append(int(reward.last.stage[0]))
+            shaped.append(r / scale)
+            success, done = success or bool(info["is_success"]), terminated or truncated
+        raw_a, gated_a = np.array(raw), np.array(gated)
+        out.append({"episode": i, "success": success, "length": len(raw),
+                    "past_stage0": float((raw_a > 0).mean()),
+                    "reset_by_vae": float(((raw_a > 0) & (gated_a == 0)).mean()),
+                    "stdr_mean": float(np.mean(stdr)), "stdr_max": float(np.max(stdr)),
+                    "shaped_mean": float(np.mean(shaped)), "shaped_max": float(np.max(shaped))})
+    env.close()
+    return out
+
+
+def main(argv=None) -> list[dict]:
+    import sys
+
+    from stdr_data.dataclass_cli import parse_dataclass
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and not argv[0].startswith("-"):
+        argv = ["--run", *argv]
+    args = parse_dataclass(Args, argv, __doc__)
+    rows = diagnose(args.run, args.checkpoint, args.episodes, args.seed, args.device)
+    for r in rows:
+        print(f"episode {r['episode']}: success {r['success']}, {r['length']} steps, past stage 0 "
+              f"{r['past_stage0']:.2f} (VAE reset {r['reset_by_vae']:.2f}), STDR mean {r['stdr_mean']:.3f} "
+              f"max {r['stdr_max']:.3f} | shaped/scale mean {r['shaped_mean']:.3f} max {r['shaped_max']:.3f}")
+    (args.run / f"diagnose_{args.checkpoint}.json").write_text(json.dumps(rows, indent=2) + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
