@@ -55,9 +55,7 @@ def diagnose(run: Path, checkpoint: str = "last", episodes: int = 3, seed: int =
         reward.prime([0], info[FRAME_KEY][None])
         raw, gated, stdr, shaped, success, done = [], [], [], [], False, False
         while not done:
-            x = np.clip((obs - norm.obs_rms.mean) / np.sqrt(norm.obs_rms.var + norm.epsilon), -norm.clip_obs,
-                        norm.clip_obs)
-            action, _ = model.predict(x.astype(np.float32), deterministic=True)
+            action, _ = model.predict(norm.normalize_obs(obs).astype(np.float32), deterministic=True)
             obs, r, terminated, truncated, info = env.step(action)
             stdr.append(float(reward(info[FRAME_KEY][None])[0]))
             raw.append(int(reward.last.raw_stage[0]))

@@ -46,8 +46,7 @@ def evaluate_run(run: Path, checkpoint: str = "best", episodes: int = 50, seed_o
         norm = pickle.load(f)
     spec = EnvSpec(args.env, args.task, args.horizon)
     t0 = time.time()
-    success, length = train_ppo.evaluate(model, norm.obs_rms, spec, episodes, norm.clip_obs, norm.epsilon,
-                                         seed=seed_offset)
+    success, length = train_ppo.evaluate(model, norm, spec, episodes, seed=seed_offset)
     return {"task": args.task, "reward": args.reward, "seed": args.seed, "checkpoint": checkpoint,
             "steps": int(model.num_timesteps), "episodes": episodes, "seed_offset": seed_offset,
             "success_rate": success, "mean_length": length, "wall_time_s": round(time.time() - t0, 1)}

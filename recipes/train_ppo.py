@@ -124,8 +124,7 @@ def load_args(run_dir: Path) -> Args:
     return Args(**d)
 
 
-def evaluate(model, obs_rms, spec, episodes: int, clip_obs: float, epsilon: float,
-             seed: int = EVAL_SEED) -> tuple[float, float]:
+def evaluate(model, norm, spec, episodes: int, seed: int = EVAL_SEED) -> tuple[float, float]:
     """Deterministic episodes on fixed initial configurations (seeds seed + i): (success rate, mean length)."""
     if episodes == 0:
         return float("nan"), float("nan")
@@ -135,8 +134,7 @@ def evaluate(model, obs_rms, spec, episodes: int, clip_obs: float, epsilon: floa
         obs, _ = env.reset(seed=seed + i)
         done, t, success = False, 0, False
         while not done:
-            x = np.clip((obs - obs_rms.mean) / np.sqrt(obs_rms.var + epsilon), -clip_obs, clip_obs)
-            action, _ = model.predict(x.astype(np.float32), deterministic=True)
+            action, _ = model.predict(norm.normalize_obs(obs).astype(np.float32), deterministic=True)
             obs, _, terminated, truncated, info = env.step(action)
             success = success or bool(info["is_success"])
             done, t = terminated or truncated, t + 1
@@ -173,7 +171,7 @@ def make_callback(args: Args, spec, venv, stdr, run_dir: Path, start_steps: int,
         def write_row(self) -> None:
             m = self.model
             vn = m.get_env()
-            success, length = evaluate(m, vn.obs_rms, spec, args.eval_episodes, vn.clip_obs, vn.epsilon)
+            success, length = evaluate(m, vn, spec, args.eval_episodes)
             elapsed = time.time() - self.t0
             prior = read_eval_csv(run_dir / "eval.csv")
             wall = (prior[-1]["wall_time_s"] if prior else 0.0) + elapsed

@@ -169,10 +169,9 @@ class GoalReward:
         return self.config.image_size
 
     def reset(self, env_ids=None) -> None:
-        if env_ids is None:
-            self._fresh[:] = True
-        else:
-            self._fresh[torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=self.device)] = True
+        from stdr_models.online import mark_fresh
+
+        mark_fresh(self._fresh, env_ids)
 
     @torch.no_grad()
     def prime(self, env_ids, frames: np.ndarray) -> None:

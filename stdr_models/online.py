@@ -23,6 +23,14 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def mark_fresh(fresh: torch.Tensor, env_ids=None) -> None:
+    """Flag envs (all when None) as starting a new episode: their next frame refills their state."""
+    if env_ids is None:
+        fresh[:] = True
+    else:
+        fresh[torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=fresh.device)] = True
+
+
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
     """Frames at the model's input size (camera frames may be larger: INTER_AREA downscale)."""
     if frames.shape[1] == size and frames.shape[2] == size:
@@ -58,10 +66,7 @@ class STDRReward:
 
     def reset(self, env_ids=None) -> None:
         """Start new episodes in these environments (all when None)."""
-        if env_ids is None:
-            self._fresh[:] = True
-        else:
-            self._fresh[torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=self.device)] = True
+        mark_fresh(self._fresh, env_ids)
 
     @torch.no_grad()
     def prime(self, env_ids, frames: np.ndarray) -> None:

@@ -76,10 +76,11 @@ class CameraFeatureWrapper(CameraFrameWrapper):
     def _features(self) -> np.ndarray:
         import torch
 
-        from stdr_models.encoders import FrozenEncoder
         from stdr_models.online import resize_frames
 
-        if self._encoder is None:
+        if self._encoder is None:  # built in the worker that steps the env
+            from stdr_models.encoders import FrozenEncoder
+
             torch.set_num_threads(self.threads)
             self._encoder = FrozenEncoder(self.encoder_args[0], pretrained=self.encoder_args[1])
         frame = resize_frames(self._frame()[None], self.image_size)
