@@ -6,8 +6,9 @@
 Reads the run folder of recipes.train_ppo (config.json for the task and horizon, <checkpoint>.zip and
 its VecNormalize statistics), plays `--episodes` episodes on held-out initial configurations (seeds
 --seed-offset + i, disjoint from the training-time evaluation set by default) and writes
-`policy_eval_<checkpoint>.json` in the run folder: success rate, mean episode length, the run's
-task / reward / seed (what recipes.table gathers).
+`policy_eval_<checkpoint>.json` in the run folder: success rate, mean episode length, the highest
+truth stage reached and the grasp rate (privileged ground truth), the run's task / reward / seed
+(what recipes.table gathers).
 """
 
 from __future__ import annotations
@@ -46,10 +47,10 @@ def evaluate_run(run: Path, checkpoint: str = "best", episodes: int = 50, seed_o
         norm = pickle.load(f)
     spec = EnvSpec(args.env, args.task, args.horizon)
     t0 = time.time()
-    success, length = train_ppo.evaluate(model, norm, spec, episodes, seed=seed_offset)
+    result = train_ppo.evaluate(model, norm, spec, episodes, seed=seed_offset)
     return {"task": args.task, "reward": args.reward, "seed": args.seed, "checkpoint": checkpoint,
             "steps": int(model.num_timesteps), "episodes": episodes, "seed_offset": seed_offset,
-            "success_rate": success, "mean_length": length, "wall_time_s": round(time.time() - t0, 1)}
+            **result, "wall_time_s": round(time.time() - t0, 1)}
 
 
 def main(argv=None) -> dict:

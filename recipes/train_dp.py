@@ -30,8 +30,9 @@ import numpy as np
 CONFIGS: dict[str, dict] = {
     # the paper's scale (DP's usual budget) for a GPU machine
     "paper": {"steps": 100_000, "batch_size": 64, "eval_episodes": 50, "inference_steps": 0},
-    # about an hour on 2 CPU cores (DP's U-Net dominates; far too few steps to imitate well)
-    "cpu-small": {"steps": 600, "batch_size": 8, "eval_episodes": 10},
+    # about an hour on 2 CPU cores (measured ~10 s/step at batch 8: the ResNet-18 + U-Net, 265M
+    # parameters, dominates); far too few steps to imitate well
+    "cpu-small": {"steps": 360, "batch_size": 8, "eval_episodes": 10},
 }
 
 

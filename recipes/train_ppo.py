@@ -39,6 +39,7 @@ CONFIGS: dict[str, dict] = {
 }
 EVAL_SEED = 10_000  # evaluation configurations: seeds EVAL_SEED + i, shared by every run
 CSV_FIELDS = ("steps", "wall_time_s", "env_steps_per_s", "eval_success_rate", "eval_mean_length",
+              "eval_truth_stage", "eval_grasp_rate",
               "train_success_rate", "train_mean_return", "stdr_mean_stage", "stdr_ood_rate")
 
 
@@ -124,24 +125,37 @@ def load_args(run_dir: Path) -> Args:
     return Args(**d)
 
 
-def evaluate(model, norm, spec, episodes: int, seed: int = EVAL_SEED) -> tuple[float, float]:
-    """Deterministic episodes on fixed initial configurations (seeds seed + i): (success rate, mean length)."""
+def evaluate(model, norm, spec, episodes: int, seed: int = EVAL_SEED) -> dict[str, float]:
+    """Deterministic episodes on fixed initial configurations (seeds seed + i).
+
+    Returns success_rate, mean_length and, from the env's privileged ground truth (never seen by the
+    policy or the reward), truth_stage: the mean of the highest truth stage each episode reached (0 ..
+    K-1; it tells ablations apart long before any of them succeeds), and grasp_rate: the fraction of
+    episodes in which the object was grasped at some point.
+    """
+    nan = float("nan")
     if episodes == 0:
-        return float("nan"), float("nan")
+        return {"success_rate": nan, "mean_length": nan, "truth_stage": nan, "grasp_rate": nan}
     env = spec.make()
-    successes, lengths = [], []
+    successes, lengths, stages, grasps = [], [], [], []
     for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
+        obs, info = env.reset(seed=seed + i)
         done, t, success = False, 0, False
+        stage, grasp = info.get("truth_stage", nan), bool(info.get("truth_grasp", False))
         while not done:
             action, _ = model.predict(norm.normalize_obs(obs).astype(np.float32), deterministic=True)
             obs, _, terminated, truncated, info = env.step(action)
             success = success or bool(info["is_success"])
+            stage = max(stage, info.get("truth_stage", nan))
+            grasp = grasp or bool(info.get("truth_grasp", False))
             done, t = terminated or truncated, t + 1
         successes.append(success)
         lengths.append(t)
+        stages.append(stage)
+        grasps.append(grasp)
     env.close()
-    return float(np.mean(successes)), float(np.mean(lengths))
+    return {"success_rate": float(np.mean(successes)), "mean_length": float(np.mean(lengths)),
+            "truth_stage": float(np.mean(stages)), "grasp_rate": float(np.mean(grasps))}
 
 
 def make_callback(args: Args, spec, venv, stdr, run_dir: Path, start_steps: int, best: float):
@@ -171,14 +185,16 @@ def make_callback(args: Args, spec, venv, stdr, run_dir: Path, start_steps: int,
         def write_row(self) -> None:
             m = self.model
             vn = m.get_env()
-            success, length = evaluate(m, vn, spec, args.eval_episodes)
+            result = evaluate(m, vn, spec, args.eval_episodes)
+            success = result["success_rate"]
             elapsed = time.time() - self.t0
             prior = read_eval_csv(run_dir / "eval.csv")
             wall = (prior[-1]["wall_time_s"] if prior else 0.0) + elapsed
             row = {
                 "steps": self.num_timesteps, "wall_time_s": round(wall, 1),
                 "env_steps_per_s": round((self.num_timesteps - self.s0) / max(elapsed, 1e-9), 1),
-                "eval_success_rate": success, "eval_mean_length": length,
+                "eval_success_rate": success, "eval_mean_length": result["mean_length"],
+                "eval_truth_stage": result["truth_stage"], "eval_grasp_rate": result["grasp_rate"],
                 "train_success_rate": float(np.mean(m.ep_success_buffer)) if m.ep_success_buffer else float("nan"),
                 "train_mean_return": (float(np.mean([e["r"] for e in m.ep_info_buffer]))
                                       if m.ep_info_buffer else float("nan")),
@@ -187,7 +203,8 @@ def make_callback(args: Args, spec, venv, stdr, run_dir: Path, start_steps: int,
             }
             self.t0, self.s0, self.stages, self.ood = time.time(), self.num_timesteps, [], []
             append_eval_csv(run_dir / "eval.csv", row)
-            for key in ("eval_success_rate", "eval_mean_length", "stdr_mean_stage", "stdr_ood_rate"):
+            for key in ("eval_success_rate", "eval_mean_length", "eval_truth_stage", "eval_grasp_rate",
+                        "stdr_mean_stage", "stdr_ood_rate"):
                 self.logger.record(f"eval/{key}", row[key])
             save_checkpoint(m, vn, run_dir, "last")
             if success > self.best or not (run_dir / "best.zip").exists():
@@ -217,12 +234,17 @@ def read_eval_csv(path: Path) -> list[dict]:
 
 
 def append_eval_csv(path: Path, row: dict) -> None:
+    """Append a row; a run resumed from an older version keeps its file's columns."""
+    fields = CSV_FIELDS
+    if path.exists():
+        with path.open() as f:
+            fields = tuple(next(csv.reader(f), CSV_FIELDS))
     new = not path.exists()
     with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w = csv.DictWriter(f, fieldnames=fields)
         if new:
             w.writeheader()
-        w.writerow({k: row[k] for k in CSV_FIELDS})
+        w.writerow({k: row.get(k, float("nan")) for k in fields})
         f.flush()
 
 

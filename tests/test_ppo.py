@@ -44,6 +44,7 @@ def test_ppo_runs_with_each_reward(reward, vec, tiny_model, progress_only_model,
     rows = train_ppo.read_eval_csv(run / "eval.csv")
     assert [r["steps"] for r in rows] == [128, 256]
     assert all(0.0 <= r["eval_success_rate"] <= 1.0 and r["env_steps_per_s"] > 0 for r in rows)
+    assert all(0.0 <= r["eval_truth_stage"] <= 3.0 and 0.0 <= r["eval_grasp_rate"] <= 1.0 for r in rows)
     assert np.isfinite(rows[-1]["train_mean_return"])
     stage = rows[-1]["stdr_mean_stage"]
     if reward.startswith("stdr"):
@@ -84,6 +85,32 @@ def test_bad_reward_arguments(tiny_model, tmp_path):
                         "--out", str(tmp_path / "b")])
     with pytest.raises(FileNotFoundError, match="no STDR checkpoint"):
         train_ppo.main([*TINY, "--reward", "stdr", "--reward-checkpoint", str(tmp_path), "--out", str(tmp_path / "c")])
+
+
+def test_evaluation_reports_truth_stage_and_grasp():
+    """evaluate() on the scripted pick-place expert reaches the last truth stage with a grasp; a policy
+    that never moves stays in stage 0 without one (the ablation metrics before anything succeeds)."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from stdr_models.envs import EnvSpec
+
+    class Identity:
+        def normalize_obs(self, obs):
+            return obs
+
+    class Scripted:
+        def __init__(self, act):
+            self.act = act
+
+        def predict(self, obs, deterministic=True):
+            return self.act(obs), None
+
+    spec = EnvSpec("metaworld", "pick-place-v3", 150)
+    expert = ENV_POLICY_MAP["pick-place-v3"]()
+    good = train_ppo.evaluate(Scripted(lambda o: np.clip(expert.get_action(o), -1, 1)), Identity(), spec, 2)
+    assert good["success_rate"] == 1.0 and good["truth_stage"] == 3.0 and good["grasp_rate"] == 1.0
+    idle = train_ppo.evaluate(Scripted(lambda o: np.zeros(4, np.float32)), Identity(), spec, 1)
+    assert idle == {"success_rate": 0.0, "mean_length": 150.0, "truth_stage": 0.0, "grasp_rate": 0.0}
 
 
 def _expert_vec_env(reward: str, success_reward: str, horizon: int):
