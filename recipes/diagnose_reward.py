@@ -5,10 +5,12 @@ and OOD resets show up here.
 
 Replays the run's policy (deterministic, evaluation configurations), renders the reward model's
 camera and prints per episode: success, length, the share of frames the discriminator puts past
-stage 0 and how many of those the VAE gate resets, the STDR reward's mean and max (without the
-success override) and the env's shaped reward / its scale. A high STDR reward on episodes that
-neither succeed nor score on the shaped reward is the reward being exploited. Writes
-diagnose_<checkpoint>.json in the run folder.
+stage 0 and how many of those the VAE gate resets, the share of frames whose (gated) stage is
+ahead of the simulator's truth stage, the STDR reward's mean and max (without the success override)
+and the env's shaped reward / its scale. A high STDR reward on episodes that neither succeed nor
+score on the shaped reward is the reward being exploited. `--reward-checkpoint` scores the same
+rollouts with another reward model (e.g. one retrained with the rollouts of recipes.record_policy
+as negatives). Writes diagnose_<checkpoint>[_<reward checkpoint name>].json in the run folder.
 """
 
 from __future__ import annotations
@@ -27,11 +29,12 @@ class Args:
     checkpoint: str = "last"  # last | best
     episodes: int = 3
     seed: int = 10_000  # the training-time evaluation configurations
+    reward_checkpoint: Path | None = None  # default: the run's own reward model
     device: str = "cpu"
 
 
 def diagnose(run: Path, checkpoint: str = "last", episodes: int = 3, seed: int = 10_000,
-             device: str = "cpu") -> list[dict]:
+             device: str = "cpu", reward_checkpoint: Path | None = None) -> list[dict]:
     from stable_baselines3 import PPO
 
     from recipes.train_ppo import load_args
@@ -44,7 +47,7 @@ def diagnose(run: Path, checkpoint: str = "last", episodes: int = 3, seed: int =
     model = PPO.load(run / f"{checkpoint}.zip", device=device)
     with (run / f"{checkpoint}_vecnormalize.pkl").open("rb") as f:
         norm = pickle.load(f)
-    reward = load_stdr_reward(args.reward, args.reward_checkpoint, device=device)
+    reward = load_stdr_reward(args.reward, reward_checkpoint or args.reward_checkpoint, device=device)
     base = EnvSpec(args.env, args.task, args.horizon).make()
     scale = float(getattr(base, "reward_scale", 1.0))
     env = CameraFrameWrapper(base, reward.config.camera, args.render_size or reward.image_size)
@@ -53,19 +56,21 @@ def diagnose(run: Path, checkpoint: str = "last", episodes: int = 3, seed: int =
         obs, info = env.reset(seed=seed + i)
         reward.reset()
         reward.prime([0], info[FRAME_KEY][None])
-        raw, gated, stdr, shaped, success, done = [], [], [], [], False, False
+        raw, gated, truth, stdr, shaped, success, done = [], [], [], [], [], False, False
         while not done:
             action, _ = model.predict(norm.normalize_obs(obs).astype(np.float32), deterministic=True)
             obs, r, terminated, truncated, info = env.step(action)
             stdr.append(float(reward(info[FRAME_KEY][None])[0]))
             raw.append(int(reward.last.raw_stage[0]))
             gated.append(int(reward.last.stage[0]))
+            truth.append(int(info.get("truth_stage", -1)))
             shaped.append(r / scale)
             success, done = success or bool(info["is_success"]), terminated or truncated
         raw_a, gated_a = np.array(raw), np.array(gated)
         out.append({"episode": i, "success": success, "length": len(raw),
                     "past_stage0": float((raw_a > 0).mean()),
                     "reset_by_vae": float(((raw_a > 0) & (gated_a == 0)).mean()),
+                    "ahead_of_truth": float((gated_a > np.array(truth)).mean()),
                     "stdr_mean": float(np.mean(stdr)), "stdr_max": float(np.max(stdr)),
                     "shaped_mean": float(np.mean(shaped)), "shaped_max": float(np.max(shaped))})
     env.close()
@@ -81,12 +86,14 @@ def main(argv=None) -> list[dict]:
     if argv and not argv[0].startswith("-"):
         argv = ["--run", *argv]
     args = parse_dataclass(Args, argv, __doc__)
-    rows = diagnose(args.run, args.checkpoint, args.episodes, args.seed, args.device)
+    rows = diagnose(args.run, args.checkpoint, args.episodes, args.seed, args.device, args.reward_checkpoint)
     for r in rows:
         print(f"episode {r['episode']}: success {r['success']}, {r['length']} steps, past stage 0 "
-              f"{r['past_stage0']:.2f} (VAE reset {r['reset_by_vae']:.2f}), STDR mean {r['stdr_mean']:.3f} "
+              f"{r['past_stage0']:.2f} (VAE reset {r['reset_by_vae']:.2f}), ahead of truth {r['ahead_of_truth']:.2f}, "
+              f"STDR mean {r['stdr_mean']:.3f} "
               f"max {r['stdr_max']:.3f} | shaped/scale mean {r['shaped_mean']:.3f} max {r['shaped_max']:.3f}")
-    (args.run / f"diagnose_{args.checkpoint}.json").write_text(json.dumps(rows, indent=2) + "\n")
+    suffix = f"_{args.reward_checkpoint.name}" if args.reward_checkpoint else ""
+    (args.run / f"diagnose_{args.checkpoint}{suffix}.json").write_text(json.dumps(rows, indent=2) + "\n")
     return rows
 
 

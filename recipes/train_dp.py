@@ -30,9 +30,10 @@ import numpy as np
 CONFIGS: dict[str, dict] = {
     # the paper's scale (DP's usual budget) for a GPU machine
     "paper": {"steps": 100_000, "batch_size": 64, "eval_episodes": 50, "inference_steps": 0},
-    # about an hour on 2 CPU cores (measured ~10 s/step at batch 8: the ResNet-18 + U-Net, 265M
-    # parameters, dominates); far too few steps to imitate well
-    "cpu-small": {"steps": 360, "batch_size": 8, "eval_episodes": 10},
+    # about an hour on 2 CPU cores: LeRobot's default U-Net (512,1024,2048: 265M parameters) took ~10 s
+    # per step at batch 8 here; a quarter of its channels (29M) halves that. Far too few steps to
+    # imitate well, but the same recipe as the paper's.
+    "cpu-small": {"steps": 500, "batch_size": 8, "eval_episodes": 10, "down_dims": [128, 256, 512]},
 }
 
 
@@ -44,6 +45,7 @@ class Args:
     steps: int = 2_000
     batch_size: int = 16
     backbone_weights: str = "imagenet"  # imagenet | none
+    down_dims: list[int] | None = None  # the U-Net's channels per level (None: LeRobot's 512,1024,2048)
     inference_steps: int = 10  # DDIM denoising steps per action chunk (0: LeRobot's default, 100 DDPM steps)
     device: str = "auto"
     seed: int = 0
@@ -74,6 +76,8 @@ def lerobot_train_command(args: Args, device: str) -> list[str]:
            f"--output_dir={args.out / 'train'}", f"--steps={args.steps}", f"--batch_size={args.batch_size}",
            f"--save_freq={args.steps}", "--env_eval_freq=0", f"--log_freq={max(1, min(200, args.steps // 10))}",
            f"--num_workers={args.num_workers}", "--wandb.enable=false", f"--seed={args.seed}"]
+    if args.down_dims:
+        cmd.append(f"--policy.down_dims=[{','.join(map(str, args.down_dims))}]")
     if args.inference_steps > 0:  # DDPM's 100 steps per chunk cost ~15 s on a CPU core
         cmd += ["--policy.noise_scheduler_type=DDIM", f"--policy.num_inference_steps={args.inference_steps}"]
     if args.backbone_weights == "none":

@@ -2,6 +2,11 @@
 
     python -m recipes.train_reward --dataset data/pick-place --out checkpoints/pick-place
     python -m recipes.train_reward --dataset data/pick-place --labels truth   # oracle labels, no annotation
+    python -m recipes.train_reward --dataset data/pick-place --negatives data/pp-policy   # + hard negatives
+
+`--negatives` adds datasets whose unsuccessful episodes count as negatives beside the dataset's own
+random rollouts (e.g. a policy's reward-hacking rollouts, recipes.record_policy): stage 0 for the
+discriminator, out of distribution for the VAE. They must show the same camera at the same size.
 
 Writes a LeRobot-format checkpoint (config.json + model.safetensors) plus train_report.json.
 Frames are encoded once (cached, see stdr_models.features); training runs on the features.
@@ -11,7 +16,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -20,6 +25,7 @@ import torch
 @dataclass
 class Args:
     dataset: Path = Path("data/pick-place")  # LeRobot dataset with stage labels
+    negatives: list[Path] = field(default_factory=list)  # more datasets whose failed episodes are negatives
     out: Path = Path("checkpoints/stdr")  # checkpoint folder (refused if it exists, see --overwrite)
     labels: str = "active"  # "active": the annotator's stage_index; "truth": simulator truth (oracle)
     camera: str | None = None  # default: the dataset's first camera
@@ -46,6 +52,28 @@ def resolve_device(device: str) -> str:
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     return device
+
+
+def load_negatives(path: Path, camera: str, size: int, encoder: str, pretrained: bool, device: str,
+                   cache_dir: Path | None) -> list:
+    """The unsuccessful episodes of `path` as negatives (features of `camera` at `size`)."""
+    import dataclasses
+
+    from stdr_data.info import dataset_summary
+    from stdr_models.features import load_episodes
+
+    cams = dataset_summary(path)["cameras"]
+    if camera not in cams:
+        raise SystemExit(f"--negatives {path}: no camera {camera!r} (the training dataset's); it has {', '.join(cams)}")
+    if int(cams[camera][0]) != size:
+        raise SystemExit(f"--negatives {path}: camera {camera!r} is {cams[camera][0]}px, the model trains on {size}px")
+    episodes = load_episodes(path, encoder=encoder, pretrained=pretrained, image_size=size, camera=camera,
+                             labels="none", device=device, cache_dir=cache_dir)
+    failed = [dataclasses.replace(e, kind="failure" if e.kind == "expert" else e.kind)
+              for e in episodes if not e.success.any()]
+    if not failed:
+        raise SystemExit(f"--negatives {path}: every episode succeeds; nothing to use as a negative")
+    return failed
 
 
 def main(argv=None) -> Path:
@@ -88,11 +116,15 @@ def main(argv=None) -> Path:
     episodes = load_episodes(args.dataset, encoder=args.encoder, pretrained=not args.random_encoder,
                              image_size=size, camera=camera, labels=args.labels, views=views, device=device,
                              cache_dir=args.cache_dir)
+    extra = [e for path in args.negatives
+             for e in load_negatives(path, camera, size, args.encoder, not args.random_encoder, device, args.cache_dir)]
     t1 = time.perf_counter()
-    model, report = train_stdr(cfg, episodes, device=device, steps=args.steps)
+    model, report = train_stdr(cfg, episodes + extra, device=device, steps=args.steps)
     t2 = time.perf_counter()
     model.save_pretrained(args.out)
-    report |= {"dataset": str(args.dataset), "encode_seconds": t1 - t0, "train_seconds": t2 - t1,
+    report |= {"dataset": str(args.dataset), "encode_seconds": t1 - t0,
+               "extra_negatives": {str(p): dataset_fingerprint(p) for p in args.negatives},
+               "extra_negative_episodes": len(extra), "train_seconds": t2 - t1,
                "episodes": len(episodes), "experts": sum(e.kind == "expert" for e in episodes), "device": device}
     (args.out / "train_report.json").write_text(json.dumps(report, indent=2))
     print(f"saved {args.out} (delta={report['delta']:.3f}, database {report['database_size']} frames, "

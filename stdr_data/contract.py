@@ -37,8 +37,9 @@ EPISODE_RETRIES = "stdr/retries"
 EPISODE_SUCCESS = "stdr/success"
 EPISODE_ANNOTATOR = "stdr/annotator"
 
-EpisodeKind = Literal["expert", "random", "failure"]
-EPISODE_KINDS: tuple[str, ...] = ("expert", "random", "failure")
+# policy: rollouts of a learned policy (recipes.record_policy), the failed ones are hard negatives
+EpisodeKind = Literal["expert", "random", "failure", "policy"]
+EPISODE_KINDS: tuple[str, ...] = ("expert", "random", "failure", "policy")
 
 # --- per-dataset metadata files (under meta/) -------------------------------------------
 STDR_META_FILE = "stdr.json"

@@ -16,15 +16,16 @@ from stdr_data.sources.metaworld import PLATFORM, ROBOT_TYPE, MetaWorldConfig, M
 from stdr_data.writer import AppenderProcess, StagedDatasetWriter, write_json_atomic
 
 
-def episode_plan(episodes: int, negatives: int) -> list[tuple[str, str, int]]:
-    """(shard name, kind, slot) for every episode, in dataset order: experts first, then negatives."""
-    if episodes < 1:
+def episode_plan(episodes: int, negatives: int, policy_episodes: int = 0) -> list[tuple[str, str, int]]:
+    """(shard name, kind, slot) for every episode, in dataset order: experts, random rollouts, then
+    rollouts of a given policy. A dataset of policy rollouts alone (no experts) is allowed."""
+    if episodes < 0 or (episodes == 0 and policy_episodes == 0):
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
-    if negatives < 0:
+    if negatives < 0 or policy_episodes < 0:
         raise ValueError(f"--negatives must be >= 0, got {negatives}")
-    return [(f"expert_{i:04d}", "expert", i) for i in range(episodes)] + [
-        (f"random_{i:04d}", "random", i) for i in range(negatives)
-    ]
+    return ([(f"expert_{i:04d}", "expert", i) for i in range(episodes)]
+            + [(f"random_{i:04d}", "random", i) for i in range(negatives)]
+            + [(f"policy_{i:04d}", "policy", i) for i in range(policy_episodes)])
 
 
 def _finish(spec, fps: float, source_meta: dict):
@@ -63,17 +64,21 @@ def _finish(spec, fps: float, source_meta: dict):
 
 def convert_metaworld(config: MetaWorldConfig, out: Path, *, episodes: int = 30, negatives: int = 5,
                       seed: int = 0, resume: bool = False, overwrite: bool = False,
-                      vcodec: str | None = None, progress: bool = True, background_writer: bool = True) -> Path:
-    """Record `episodes` successful expert demos and `negatives` random rollouts into a dataset at `out`.
+                      vcodec: str | None = None, progress: bool = True, background_writer: bool = True,
+                      policy=None, policy_episodes: int = 0, policy_name: str | None = None) -> Path:
+    """Record `episodes` successful expert demos and `negatives` random rollouts into a dataset at `out`
+    (and `policy_episodes` rollouts of `policy`, state -> action, named `policy_name` in the plan).
 
     With `background_writer`, LeRobot writes each episode in a background process while the next one
     is simulated and rendered, so its per-episode encoding and statistics overlap with rendering.
     """
-    plan = episode_plan(episodes, negatives)
+    plan = episode_plan(episodes, negatives, policy_episodes)
     settings = {"platform": PLATFORM, **asdict(config), "episodes": episodes, "negatives": negatives,
                 "seed": seed, "vcodec": vcodec}
+    if policy_episodes:
+        settings |= {"policy_episodes": policy_episodes, "policy": policy_name}
     settings["cameras"] = list(config.cameras)
-    with MetaWorldSource(config) as source:  # validates the cameras before anything is written
+    with MetaWorldSource(config, policy=policy) as source:  # validates the cameras before anything is written
         writer = StagedDatasetWriter(out, settings, resume=resume, overwrite=overwrite)
         if writer.already_complete:
             print(f"{writer.out} is already complete with these settings; nothing to do.")
@@ -110,7 +115,8 @@ def _record_episodes(source: MetaWorldSource, writer: StagedDatasetWriter, datas
             dataset.append(writer.journal_dir / f"{name}.npz", kind, rec["seed"], task)
             continue
         t0 = time.perf_counter()
-        ep = source.expert_episode(seed, slot) if kind == "expert" else source.random_episode(seed, slot)
+        episode = {"expert": source.expert_episode, "random": source.random_episode, "policy": source.policy_episode}
+        ep = episode[kind](seed, slot)
         retries += ep.retries
         record = {
             "kind": kind, "slot": slot, "seed": ep.seed, "retries": ep.retries, "success": ep.succeeded,

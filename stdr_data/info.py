@@ -60,8 +60,10 @@ def dataset_summary(root: Path) -> dict[str, Any]:
         "expert_attempts": stdr.get("expert_attempts"),
         "expert_retries": stdr.get("expert_retries"),
         "expert_success_rate": stdr.get("expert_success_rate"),
+        "success_rate_by_kind": ({k: float(g.mean()) for k, g in table.groupby(C.EPISODE_KIND)[C.EPISODE_SUCCESS]}
+                                 if {C.EPISODE_KIND, C.EPISODE_SUCCESS} <= set(table.columns) else {}),
     }
-    if names:
+    if names and kinds.get("expert"):
         summary["mean_stage_frames_expert"] = _stage_durations(table, C.SPARSE_PREFIX, names, ["expert"])
         summary["mean_truth_stage_frames_expert"] = _stage_durations(table, C.TRUTH_PREFIX, names, ["expert"])
     return summary
@@ -87,7 +89,10 @@ def format_summary(s: dict[str, Any]) -> str:
             if s.get(key):
                 lines.append(f"  mean {label} stage length on experts (frames): "
                              + ", ".join(f"{n} {v:.1f}" for n, v in s[key].items()))
-    if s["expert_attempts"] is not None:
+    policy = s.get("success_rate_by_kind", {}).get("policy")
+    if policy is not None:
+        lines.append(f"policy    {s['episodes_by_kind']['policy']} rollouts, success rate {policy:.3f}")
+    if s["expert_attempts"]:
         n_exp = s["episodes_by_kind"].get("expert", 0)
         lines.append(f"experts   {n_exp} kept of {s['expert_attempts']} attempts: success rate "
                      f"{s['expert_success_rate']:.3f}, {s['expert_retries']} retried with a new seed")

@@ -14,9 +14,12 @@ def test_dp_trains_with_lerobot_and_evaluates_in_sim(button_dataset, tmp_path):
     out = tmp_path / "dp" / "button-press-v3"
     result = train_dp.main(["--dataset", str(button_dataset), "--out", str(out), "--steps", "2", "--batch-size", "2",
                             "--backbone-weights", "none", "--inference-steps", "2", "--device", "cpu",
+                            "--down-dims", "32", "64",
                             "--eval-episodes", "1", "--horizon", "3"])
     cmd = (out / "lerobot_train_command.txt").read_text()
     assert "--policy.type=diffusion" in cmd and "--dataset.episodes=[0,1]" in cmd, "experts only"
+    config = json.loads((out / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert config["down_dims"] == [32, 64] and config["noise_scheduler_type"] == "DDIM"
     assert (out / "train" / "checkpoints" / "last" / "pretrained_model" / "policy_preprocessor.json").exists()
     assert result["reward"] == "dp" and result["mean_length"] == 3 and result["success_rate"] == 0.0
     assert json.loads((out / "policy_eval_best.json").read_text())["task"] == "button-press-v3"

@@ -209,7 +209,32 @@ def test_diagnose_reward_on_the_policys_rollouts(tiny_model, tmp_path):
     r = rows[0]
     assert r["length"] == 20 and 0.0 <= r["reset_by_vae"] <= r["past_stage0"] <= 1.0
     assert 0.0 <= r["stdr_mean"] <= r["stdr_max"] <= 1.0 and 0.0 <= r["shaped_max"] <= 1.0
-    assert (run / "diagnose_last.json").exists()
+    assert (run / "diagnose_last.json").exists() and 0.0 <= r["ahead_of_truth"] <= 1.0
     dense = train_ppo.main([*TINY, "--reward", "dense", "--vec", "dummy", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="STDR rewards"):
         diagnose_reward.main([str(dense)])
+
+
+def test_policy_rollouts_become_hard_negatives(tiny_model, pick_place_dataset, tmp_path):
+    """record_policy writes the policy's rollouts (camera and size of its reward model, truth labels);
+    train_reward --negatives trains on the failed ones; diagnose_reward scores with the new model."""
+    from recipes import diagnose_reward, record_policy, train_reward
+    from stdr_data.info import dataset_summary
+
+    run = train_ppo.main([*TINY, "--reward", "stdr", "--reward-checkpoint", str(tiny_model[0]), "--vec", "dummy",
+                          "--out", str(tmp_path)])
+    rec = record_policy.main([str(run), "--episodes", "2", "--out", str(tmp_path / "rollouts"), "--no-progress"])
+    summary = dataset_summary(rec)
+    assert summary["episodes_by_kind"] == {"policy": 2} and summary["cameras"] == {"corner": [64, 64]}
+    assert summary["frames"] == 40, "episodes end at the run's horizon (20) when they fail"
+    with pytest.raises(FileExistsError):
+        record_policy.main([str(run), "--episodes", "2", "--out", str(tmp_path / "rollouts"), "--no-progress"])
+    common = ["--dataset", str(pick_place_dataset), "--labels", "truth", "--camera", "corner", "--window", "4",
+              "--steps", "5", "--no-consistency", "--device", "cpu", "--cache-dir", str(tiny_model[3])]
+    hard = train_reward.main([*common, "--negatives", str(rec), "--out", str(tmp_path / "hard")])
+    report = json.loads((hard / "train_report.json").read_text())
+    assert report["extra_negative_episodes"] == 2 and str(rec) in report["extra_negatives"]
+    with pytest.raises(SystemExit, match="128px|64px"):
+        train_reward.main([*common, "--image-size", "128", "--negatives", str(rec), "--out", str(tmp_path / "x")])
+    rows = diagnose_reward.main([str(run), "--episodes", "1", "--reward-checkpoint", str(hard)])
+    assert rows[0]["length"] == 20 and (run / "diagnose_last_hard.json").exists()

@@ -24,7 +24,7 @@ from stdr_data.stages.metaworld import MetaWorldProbeReader, stage_spec
 
 PLATFORM = "metaworld"
 ROBOT_TYPE = "sawyer"
-_KIND_CODES = {"expert": 0, "random": 1}
+_KIND_CODES = {"expert": 0, "random": 1, "policy": 2}
 
 
 def v3_tasks() -> list[str]:
@@ -156,10 +156,12 @@ class ExpertFailed(RuntimeError):
 class MetaWorldSource:
     """One MetaWorld task: a single env + renderer, reused for every episode. Close it when done."""
 
-    def __init__(self, config: MetaWorldConfig) -> None:
+    def __init__(self, config: MetaWorldConfig, policy: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        """`policy` (state -> action) is what "policy" episodes run: e.g. a trained PPO agent."""
         from metaworld.policies import ENV_POLICY_MAP
 
         self.config = config
+        self.policy = policy
         self.spec: StageSpec = stage_spec(config.task)
         self._gym_env = make_randomising_env(config.task)
         env = self.env = self._gym_env.unwrapped
@@ -188,7 +190,8 @@ class MetaWorldSource:
 
     def rollout(self, kind: str, seed: int, render: bool = True) -> Episode:
         """Record one episode. Experts stop `tail` frames after the first success or at the horizon;
-        random rollouts run `negative_length` frames."""
+        random rollouts run `negative_length` frames; policy rollouts end at success (as in RL) or
+        the horizon."""
         cfg = self.config
         obs = self.reset(seed)
         if kind == "expert":
@@ -202,6 +205,10 @@ class MetaWorldSource:
                 return rng.uniform(low, high)
 
             max_frames, stop_after_success = min(cfg.negative_length, self.horizon), False
+        elif kind == "policy":
+            if self.policy is None:
+                raise ValueError("policy episodes need MetaWorldSource(config, policy=...)")
+            policy, max_frames, stop_after_success = self.policy, self.horizon, True
         else:
             raise ValueError(f"unknown episode kind {kind!r}")
 
@@ -230,7 +237,8 @@ class MetaWorldSource:
                 obs = next_obs
                 if first_success is None and info["success"]:
                     first_success = t
-                if stop_after_success and first_success is not None and t >= first_success + cfg.tail:
+                tail = 0 if kind == "policy" else cfg.tail
+                if stop_after_success and first_success is not None and t >= first_success + tail:
                     break
         return ep
 
@@ -246,6 +254,9 @@ class MetaWorldSource:
 
     def random_episode(self, base_seed: int, slot: int) -> Episode:
         return self.rollout("random", episode_seed(base_seed, "random", slot))
+
+    def policy_episode(self, base_seed: int, slot: int) -> Episode:
+        return self.rollout("policy", episode_seed(base_seed, "policy", slot))
 
     def close(self) -> None:
         self.renderer.close()

@@ -1,0 +1,89 @@
+"""Record a trained PPO policy's own rollouts as a LeRobot dataset: hard negatives for the reward model.
+
+    python -m recipes.record_policy runs/button-press-v3/stdr/seed1 --episodes 10 --out data/bp-policy-seed1
+    python -m recipes.train_reward --dataset data/button-press --negatives data/bp-policy-seed1 --out ckpt/bp-hard
+
+A policy that exploits a learned reward visits states the experts and the random rollouts never
+showed the reward model (recipes.diagnose_reward finds them). Recording those rollouts, with the
+camera and size the run's reward model looks at, and training the reward model again with the failed
+ones as negatives (stage 0 for the discriminator, out of distribution for the VAE) closes the hole
+it found, in the spirit of the paper's random-rollout negatives and T-REX's failed trajectories.
+Episodes are kind "policy", on initial configurations disjoint from the training-time evaluation
+(seed 30000), with the simulator's truth labels like every converted dataset; episodes end at
+success or the run's horizon.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class Args:
+    run: Path = Path("runs/button-press-v3/stdr/seed1")  # a recipes.train_ppo run folder
+    out: Path = Path("data/policy-rollouts")
+    checkpoint: str = "last"  # last | best
+    episodes: int = 10
+    seed: int = 30_000  # base seed of the episodes' initial configurations
+    camera: str | None = None  # default: the run's reward-model camera, else "corner"
+    size: int | None = None  # default: the run's reward-model image size, else 128
+    deterministic: bool = True
+    overwrite: bool = False
+    progress: bool = True
+
+
+def load_policy(run: Path, checkpoint: str = "last", deterministic: bool = True):
+    """The run's policy as state -> action, with its VecNormalize observation statistics."""
+    from stable_baselines3 import PPO
+
+    model_path, stats_path = run / f"{checkpoint}.zip", run / f"{checkpoint}_vecnormalize.pkl"
+    for p in (model_path, stats_path):
+        if not p.exists():
+            raise FileNotFoundError(f"{run}: no {p.name} (has the run reached its first evaluation?)")
+    model = PPO.load(model_path, device="cpu")
+    with stats_path.open("rb") as f:
+        norm = pickle.load(f)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        action, _ = model.predict(norm.normalize_obs(obs).astype(np.float32), deterministic=deterministic)
+        return action
+
+    return act
+
+
+def main(argv=None) -> Path:
+    import sys
+
+    from recipes.train_ppo import load_args
+    from stdr_data.convert import convert_metaworld
+    from stdr_data.dataclass_cli import parse_dataclass
+    from stdr_data.info import dataset_summary, format_summary
+    from stdr_data.sources.metaworld import MetaWorldConfig
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and not argv[0].startswith("-"):
+        argv = ["--run", *argv]
+    args = parse_dataclass(Args, argv, __doc__)
+    run_args = load_args(args.run)
+    if run_args.env != "metaworld":
+        raise SystemExit(f"{args.run}: a {run_args.env} run; record_policy records MetaWorld runs")
+    camera, size = args.camera or "corner", args.size or 128
+    if run_args.reward_checkpoint is not None and (Path(run_args.reward_checkpoint) / "config.json").exists():
+        reward_cfg = json.loads((Path(run_args.reward_checkpoint) / "config.json").read_text())
+        camera = args.camera or reward_cfg.get("camera", camera)
+        size = args.size or run_args.render_size or reward_cfg.get("image_size", size)
+    config = MetaWorldConfig(task=run_args.task, cameras=(camera,), size=size, horizon=run_args.horizon)
+    out = convert_metaworld(config, args.out, episodes=0, negatives=0, seed=args.seed, overwrite=args.overwrite,
+                            progress=args.progress, policy=load_policy(args.run, args.checkpoint, args.deterministic),
+                            policy_episodes=args.episodes, policy_name=f"{args.run.resolve()}:{args.checkpoint}")
+    print(format_summary(dataset_summary(out)))
+    return out
+
+
+if __name__ == "__main__":
+    main()
