@@ -36,7 +36,29 @@ ensure_ffmpeg() {
   fi
 }
 
+# ManiSkill (SAPIEN) renders with Vulkan: without a GPU that is Mesa's lavapipe, and SAPIEN rejects
+# Mesa < 25 (Debian 12 ships 22). Debian 12's backports have Mesa 25.
+ensure_vulkan() {
+  if ls /usr/share/vulkan/icd.d/nvidia*.json /etc/vulkan/icd.d/nvidia*.json >/dev/null 2>&1; then return 0; fi
+  local mesa
+  mesa=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null | sed 's/^[0-9]*://; s/\..*//') || mesa=""
+  if [ -n "$mesa" ] && [ "$mesa" -ge 25 ]; then return 0; fi
+  local codename
+  codename=$(. /etc/os-release 2>/dev/null && echo "${VERSION_CODENAME:-}")
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && [ "$codename" = bookworm ]; then
+    echo "setup: installing Mesa >= 25 lavapipe from bookworm-backports (ManiSkill renders with Vulkan)"
+    echo "deb http://deb.debian.org/debian bookworm-backports main" > /etc/apt/sources.list.d/stdr-backports.list
+    apt-get update -qq >/dev/null
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers >/dev/null
+  else
+    echo "setup: warning: ManiSkill needs a Vulkan driver SAPIEN accepts (Mesa >= 25 lavapipe or a GPU's);" >&2
+    echo "       found mesa-vulkan-drivers ${mesa:-none}. On Debian 12, as root:" >&2
+    echo "       apt-get install -t bookworm-backports mesa-vulkan-drivers. ManiSkill tests skip until then." >&2
+  fi
+}
+
 ensure_ffmpeg
+case ",$EXTRAS," in *,maniskill,*) ensure_vulkan ;; esac
 
 want="$(sha256sum pyproject.toml | cut -d' ' -f1) extras=$EXTRAS"
 if [ -x "$VENV/bin/python" ] && [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ]; then

@@ -1,6 +1,7 @@
 """`stdr-data`: make, inspect and annotate STDR datasets.
 
     stdr-data convert metaworld --task drawer-open-v3 --episodes 30 --negatives 5 --out DIR
+    stdr-data convert maniskill --task PushCube-v1 --episodes 30 --negatives 5 --out DIR
     stdr-data info DIR
     stdr-data annotate DIR --annotator {vlm,oracle,changepoint,sarm} [--vlm-url URL --model NAME]
     stdr-data annotate-eval DIR [DIR ...] [--annotation NAME] [--out report.json]
@@ -46,6 +47,26 @@ def _add_convert(sub) -> None:
     group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
     mw.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    ms = sources.add_parser("maniskill", help="ManiSkill 3 scripted experts + random rollouts (the maniskill extra)",
+                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ms.add_argument("--task", required=True, help="PullCube-v1, PushCube-v1 or PickCube-v1")
+    ms.add_argument("--episodes", type=int, default=30, help="successful expert episodes to keep")
+    ms.add_argument("--negatives", type=int, default=5, help="random-policy rollouts (the VAE's negatives)")
+    ms.add_argument("--out", type=Path, required=True, help="output dataset directory")
+    ms.add_argument("--size", type=int, default=128, help="sensor camera height and width in pixels")
+    ms.add_argument("--seed", type=int, default=0, help="base seed of every episode's initial configuration")
+    ms.add_argument("--horizon", type=int, default=None, help="max frames per expert episode (default: task's 50)")
+    ms.add_argument("--tail", type=int, default=5, help="frames kept after the first success")
+    ms.add_argument("--negative-length", type=int, default=50, help="frames per random rollout")
+    ms.add_argument("--max-retries", type=int, default=20, help="failed expert attempts allowed per episode")
+    ms.add_argument("--backend", default="auto", help="simulation backend: auto (gpu with CUDA), cpu or gpu")
+    ms.add_argument("--vcodec", default=None, help="video codec (default: LeRobot's, libsvtav1)")
+    ms.add_argument("--inline-writer", action="store_true", help="write episodes in this process")
+    group = ms.add_mutually_exclusive_group()
+    group.add_argument("--resume", action="store_true", help="continue an interrupted conversion")
+    group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
+    ms.add_argument("--no-progress", action="store_true", help="no progress bar")
+
     vid = sources.add_parser("video", help="a folder of video clips, one episode each",
                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     vid.add_argument("--videos", type=Path, required=True, help="folder of .mp4/.webm clips")
@@ -77,6 +98,20 @@ def _run_convert_metaworld(args) -> int:
                              horizon=args.horizon, tail=args.tail, negative_length=args.negative_length,
                              max_retries=args.max_retries)
     out = convert_metaworld(config, args.out, episodes=args.episodes, negatives=args.negatives, seed=args.seed,
+                            resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
+                            progress=not args.no_progress, background_writer=not args.inline_writer)
+    print(format_summary(dataset_summary(out)))
+    return 0
+
+
+def _run_convert_maniskill(args) -> int:
+    from stdr_data.convert import convert_maniskill
+    from stdr_data.info import dataset_summary, format_summary
+    from stdr_data.sources.maniskill import ManiSkillConfig
+
+    config = ManiSkillConfig(task=args.task, size=args.size, horizon=args.horizon, tail=args.tail,
+                             negative_length=args.negative_length, max_retries=args.max_retries, backend=args.backend)
+    out = convert_maniskill(config, args.out, episodes=args.episodes, negatives=args.negatives, seed=args.seed,
                             resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
                             progress=not args.no_progress, background_writer=not args.inline_writer)
     print(format_summary(dataset_summary(out)))
@@ -183,11 +218,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from stdr_data.annotate.backends import BackendUnavailable
     from stdr_data.annotate.vlm import AnnotationFailed
+    from stdr_data.sources.maniskill import VulkanUnavailable
     from stdr_data.sources.metaworld import ExpertFailed
 
     try:
         if args.command == "convert" and args.source == "metaworld":
             return _run_convert_metaworld(args)
+        if args.command == "convert" and args.source == "maniskill":
+            return _run_convert_maniskill(args)
         if args.command == "convert":
             return _run_convert_other(args)
         if args.command == "info":
@@ -205,6 +243,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except ExpertFailed as e:
         print(f"stdr-data: error: {e}; finished episodes are kept (--resume continues)", file=sys.stderr)
+        return 1
+    except (VulkanUnavailable, ModuleNotFoundError) as e:
+        print(f"stdr-data: error: {e}", file=sys.stderr)
         return 1
     except (ValueError, FileExistsError, FileNotFoundError) as e:
         print(f"stdr-data: error: {e}", file=sys.stderr)

@@ -1,4 +1,5 @@
-"""Simulator experts -> LeRobot dataset with truth labels: the episode plan, progress, and metadata."""
+"""Simulator experts (MetaWorld, ManiSkill) -> LeRobot dataset with truth labels: the episode plan,
+progress, and metadata."""
 
 from __future__ import annotations
 
@@ -72,24 +73,48 @@ def convert_metaworld(config: MetaWorldConfig, out: Path, *, episodes: int = 30,
     With `background_writer`, LeRobot writes each episode in a background process while the next one
     is simulated and rendered, so its per-episode encoding and statistics overlap with rendering.
     """
+    settings = {"platform": PLATFORM, **asdict(config), "cameras": list(config.cameras)}
+    return _convert(lambda: MetaWorldSource(config, policy=policy), settings, PLATFORM, ROBOT_TYPE, config, out,
+                    episodes=episodes, negatives=negatives, seed=seed, resume=resume, overwrite=overwrite,
+                    vcodec=vcodec, progress=progress, background_writer=background_writer,
+                    policy_episodes=policy_episodes, policy_name=policy_name)
+
+
+def convert_maniskill(config, out: Path, *, episodes: int = 30, negatives: int = 5, seed: int = 0,
+                      resume: bool = False, overwrite: bool = False, vcodec: str | None = None,
+                      progress: bool = True, background_writer: bool = True,
+                      policy=None, policy_episodes: int = 0, policy_name: str | None = None) -> Path:
+    """The same for a ManiSkill 3 task (`stdr_data.sources.maniskill.ManiSkillConfig`)."""
+    from stdr_data.sources import maniskill
+
+    settings = {"platform": maniskill.PLATFORM, **asdict(config), "cameras": list(config.cameras),
+                "control_mode": maniskill.CONTROL_MODE}
+    return _convert(lambda: maniskill.ManiSkillSource(config, policy=policy), settings, maniskill.PLATFORM,
+                    maniskill.ROBOT_TYPE, config, out, episodes=episodes, negatives=negatives, seed=seed,
+                    resume=resume, overwrite=overwrite, vcodec=vcodec, progress=progress,
+                    background_writer=background_writer, policy_episodes=policy_episodes, policy_name=policy_name)
+
+
+def _convert(make_source, settings: dict, platform: str, robot_type: str, config, out: Path, *, episodes: int,
+             negatives: int, seed: int, resume: bool, overwrite: bool, vcodec: str | None, progress: bool,
+             background_writer: bool, policy_episodes: int, policy_name: str | None) -> Path:
+    """Plan, record (journaled, resumable) and publish a simulator's episodes as a LeRobot dataset."""
     plan = episode_plan(episodes, negatives, policy_episodes)
-    settings = {"platform": PLATFORM, **asdict(config), "episodes": episodes, "negatives": negatives,
-                "seed": seed, "vcodec": vcodec}
+    settings = {**settings, "episodes": episodes, "negatives": negatives, "seed": seed, "vcodec": vcodec}
     if policy_episodes:
         settings |= {"policy_episodes": policy_episodes, "policy": policy_name}
-    settings["cameras"] = list(config.cameras)
-    with MetaWorldSource(config, policy=policy) as source:  # validates the cameras before anything is written
+    with make_source() as source:  # validates the cameras before anything is written
         writer = StagedDatasetWriter(out, settings, resume=resume, overwrite=overwrite)
         if writer.already_complete:
             print(f"{writer.out} is already complete with these settings; nothing to do.")
             return writer.out
-        source_meta = {"platform": PLATFORM, "robot_type": ROBOT_TYPE, "cameras": list(config.cameras),
+        source_meta = {"platform": platform, "robot_type": robot_type, "cameras": list(config.cameras),
                        "image_size": [config.size, config.size], "fps": source.fps}
         appender = {
-            "root": writer.dataset_dir, "repo_id": f"stdr/{PLATFORM}-{config.task}", "fps": source.fps,
+            "root": writer.dataset_dir, "repo_id": f"stdr/{platform}-{config.task}", "fps": source.fps,
             "features": C.frame_features(list(config.cameras), config.size, config.size,
                                          source.state_dim, source.action_dim),
-            "robot_type": ROBOT_TYPE, "vcodec": vcodec,
+            "robot_type": robot_type, "vcodec": vcodec,
         }
         with AppenderProcess(appender, background=background_writer) as dataset:
             _record_episodes(source, writer, dataset, plan, seed, progress)
