@@ -1,10 +1,11 @@
-"""PPO (Stable-Baselines3) on a MetaWorld task with the reward under study.
+"""PPO (Stable-Baselines3) on a MetaWorld or ManiSkill task with the reward under study.
 
     python -m recipes.train_ppo --task drawer-open-v3 --reward dense --seed 0
     python -m recipes.train_ppo --task drawer-open-v3 --reward stdr --reward-checkpoint checkpoints/drawer-open
     python -m recipes.train_ppo --task button-press-v3 --reward sparse --config cpu-small --seed 1
     python -m recipes.train_ppo --run-dir runs/drawer-open-v3/stdr/seed0 --resume   # continue a run
     python -m recipes.train_ppo --run-dir runs/drawer-open-v3/stdr/seed0 --resume --total-steps 200000
+    python -m recipes.train_ppo --env maniskill --task PushCube-v1 --reward dense --config cpu-small
 
 The policy observes the state vector; the reward model (STDR variants only) sees the rendered
 camera it was trained on. Rewards share one scale, [0, 1] with 1.0 on success; episodes end at
@@ -37,6 +38,11 @@ CONFIGS: dict[str, dict] = {
     "cpu-small": {"total_steps": 40_000, "n_envs": 4, "n_steps": 512, "horizon": 200, "eval_every": 4_000,
                   "eval_episodes": 10},
 }
+# Per-platform settings over the preset: ManiSkill's own PPO baseline (examples/baselines/ppo: gamma 0.8,
+# GAE lambda 0.9, 8 update epochs, target KL 0.1) on its 50-step episodes.
+PLATFORM_SETTINGS: dict[str, dict] = {
+    "maniskill": {"horizon": 50, "gamma": 0.8, "gae_lambda": 0.9, "n_epochs": 8, "target_kl": 0.1},
+}
 EVAL_SEED = 10_000  # evaluation configurations: seeds EVAL_SEED + i, shared by every run
 CSV_FIELDS = ("steps", "wall_time_s", "env_steps_per_s", "eval_success_rate", "eval_mean_length",
               "eval_truth_stage", "eval_grasp_rate",
@@ -45,7 +51,7 @@ CSV_FIELDS = ("steps", "wall_time_s", "env_steps_per_s", "eval_success_rate", "e
 
 @dataclass
 class Args:
-    env: str = "metaworld"  # platform
+    env: str = "metaworld"  # platform: metaworld | maniskill
     task: str = "drawer-open-v3"
     reward: str = "stdr"  # stdr | stdr-stage-only | stdr-progress-only | stdr-no-grasp | sparse | dense | vip | liv
     reward_checkpoint: Path | None = None  # STDR (or VIP/LIV, recipes.train_goal_reward) checkpoint folder
@@ -93,12 +99,13 @@ class Args:
 
 
 def resolve_args(args: Args) -> Args:
-    """Apply the --config preset to the fields left at their defaults; fill in the run folder."""
-    if args.config is not None:
-        defaults = Args(reward=args.reward)
-        for key, value in CONFIGS[args.config].items():
-            if getattr(args, key) == getattr(defaults, key):
-                setattr(args, key, value)
+    """Apply the --config preset, then the platform's settings, to the fields left at their defaults;
+    fill in the run folder."""
+    defaults = Args(reward=args.reward)
+    preset = (CONFIGS[args.config] if args.config is not None else {}) | PLATFORM_SETTINGS.get(args.env, {})
+    for key, value in preset.items():
+        if getattr(args, key) == getattr(defaults, key):
+            setattr(args, key, value)
     if args.run_dir is None:
         args.run_dir = args.out / args.task / args.reward / f"seed{args.seed}"
     return args

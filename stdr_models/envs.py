@@ -36,7 +36,7 @@ STDR_VARIANTS: dict[str, dict] = {
 ENV_REWARDS = ("sparse", "dense")
 GOAL_REWARDS = ("vip", "liv")  # baselines (stdr_models.goal_reward), checkpoints from recipes.train_goal_reward
 REWARDS = (*STDR_VARIANTS, *ENV_REWARDS, *GOAL_REWARDS)
-PLATFORMS = ("metaworld",)
+PLATFORMS = ("metaworld", "maniskill")
 
 
 def check_reward(reward: str) -> str:
@@ -59,8 +59,14 @@ class EnvSpec:
         if self.env not in PLATFORMS:
             raise ValueError(f"unknown env platform {self.env!r}; available: {', '.join(PLATFORMS)}")
 
-    def make(self, terminate_on_success: bool = True):
-        """The bare task env (state observations, `info["is_success"]`, truncation at the horizon)."""
+    def make(self, terminate_on_success: bool = True, render_size: int | None = None):
+        """The bare task env (state observations, `info["is_success"]`, truncation at the horizon).
+        `render_size`: ManiSkill renders its sensor camera at that size (MetaWorld renders on demand)."""
+        if self.env == "maniskill":
+            from stdr_data.sources.maniskill import ManiSkillTaskEnv
+
+            return ManiSkillTaskEnv(self.task, horizon=self.horizon, terminate_on_success=terminate_on_success,
+                                    render_size=render_size)
         from stdr_data.sources.metaworld import MetaWorldTaskEnv
 
         return MetaWorldTaskEnv(self.task, horizon=self.horizon, terminate_on_success=terminate_on_success)
@@ -102,7 +108,7 @@ def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, en
     def thunk():
         import stdr_data  # noqa: F401  (headless GL set-up before MuJoCo loads in a fresh worker)
 
-        env = spec.make()
+        env = spec.make(render_size=size if camera is not None else None)
         if reward in ENV_REWARDS:
             env = TaskReward(env, reward)
         if camera is not None:

@@ -5,6 +5,7 @@ extra or a Vulkan driver SAPIEN accepts."""
 from __future__ import annotations
 
 import importlib.util
+import json
 
 import numpy as np
 import pytest
@@ -51,21 +52,29 @@ def test_scripted_expert_succeeds_with_monotone_complete_truth(task):
     env.close()
 
 
-@needs_vulkan
-def test_tiny_conversion_is_a_lerobot_dataset_with_truth(tmp_path):
+@pytest.fixture(scope="module")
+def pick_dataset(tmp_path_factory):
+    """PickCube-v1: 2 experts + 1 random rollout at 64x64 (real SAPIEN rendering)."""
+    from stdr_data.convert import convert_maniskill
+
+    if not VULKAN_OK:
+        pytest.skip(f"no Vulkan driver for SAPIEN: {VULKAN_WHY}")
+    cfg = ms.ManiSkillConfig("PickCube-v1", size=64, negative_length=10, backend="cpu")
+    return convert_maniskill(cfg, tmp_path_factory.mktemp("ms") / "pick", episodes=2, negatives=1, progress=False,
+                             background_writer=False)
+
+
+def test_tiny_conversion_is_a_lerobot_dataset_with_truth(pick_dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from stdr_data.convert import convert_maniskill
     from stdr_data.info import dataset_summary
 
-    cfg = ms.ManiSkillConfig("PickCube-v1", size=64, negative_length=10, backend="cpu")
-    out = convert_maniskill(cfg, tmp_path / "pick", episodes=2, negatives=1, progress=False, background_writer=False)
-    s = dataset_summary(out)
+    s = dataset_summary(pick_dataset)
     assert s["platform"] == "maniskill" and s["episodes_by_kind"] == {"expert": 2, "random": 1}
     assert s["cameras"] == {"base_camera": [64, 64]} and s["fps"] == 20
     assert s["stage_names"] == ["reach", "grasp", "move"] and s["grasp_stage"] == 1
     assert s["expert_success_rate"] == 1.0
-    ds = LeRobotDataset("local/pick", root=out)
+    ds = LeRobotDataset("local/pick", root=pick_dataset)
     frame = ds[0]
     assert tuple(frame["observation.images.base_camera"].shape) == (3, 64, 64)
     assert float(frame["observation.images.base_camera"].std()) > 0.01, "a rendered image, not a blank one"
@@ -77,6 +86,28 @@ def test_tiny_conversion_is_a_lerobot_dataset_with_truth(tmp_path):
         assert np.all(np.diff(labels) >= 0) and set(labels) == {0, 1, 2}, "experts go through every stage"
     grasp = np.asarray(ds.hf_dataset["truth.grasp"]).reshape(-1)
     assert grasp[episodes == 0].any() and not grasp[episodes == 2].all()
+
+
+@pytest.mark.parametrize("reward", ["dense", "stdr"])
+def test_ppo_on_maniskill(reward, pick_dataset, tmp_path):
+    """recipes.train_ppo --env maniskill: ManiSkill's PPO settings, 50-step episodes; the STDR reward
+    scores the env's own sensor frames (a tiny checkpoint trained on the converted dataset)."""
+    from recipes import train_ppo, train_reward
+
+    flags = ["--env", "maniskill", "--task", "PickCube-v1", "--reward", reward, "--total-steps", "128",
+             "--n-envs", "2", "--n-steps", "64", "--batch-size", "64", "--n-epochs", "1", "--eval-every", "128",
+             "--eval-episodes", "1", "--vec", "dummy", "--device", "cpu", "--no-progress", "--out", str(tmp_path)]
+    if reward == "stdr":
+        ckpt = train_reward.main(["--dataset", str(pick_dataset), "--labels", "truth", "--window", "4", "--steps", "5",
+                                  "--no-consistency", "--device", "cpu", "--out", str(tmp_path / "ckpt")])
+        flags += ["--reward-checkpoint", str(ckpt)]
+    run = train_ppo.main(flags)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["horizon"] == 50 and cfg["gamma"] == 0.8 and cfg["n_epochs"] == 1, "explicit flags win"
+    rows = train_ppo.read_eval_csv(run / "eval.csv")
+    assert [r["steps"] for r in rows] == [128] and rows[0]["eval_mean_length"] <= 50
+    assert 0.0 <= rows[0]["eval_truth_stage"] <= 2.0
+    assert np.isfinite(rows[0]["stdr_mean_stage"]) == (reward == "stdr")
 
 
 def test_vulkan_status_names_the_missing_driver(tmp_path, monkeypatch):

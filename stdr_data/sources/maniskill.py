@@ -23,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 from stdr_data.sources.episode import Episode
@@ -297,3 +298,72 @@ class ManiSkillSource:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class ManiSkillTaskEnv(gym.Env):
+    """A ManiSkill task as a Gymnasium env for RL, like `MetaWorldTaskEnv`: numpy state observations
+    (`obs["state"]`), ManiSkill's normalized dense reward in [0, 1] (`reward_scale` 1), `info["is_success"]`,
+    the truth stage and grasp (evaluation only), a horizon, and episodes that end at the first
+    success. `reset(seed=s)` starts a reproducible stream of initial configurations. Given
+    `render_size`, the sensor camera is rendered every step and `render_camera` returns its frame."""
+
+    reward_scale = 1.0
+
+    def __init__(self, task: str, horizon: int | None = None, terminate_on_success: bool = True,
+                 render_size: int | None = None, backend: str = "auto") -> None:
+        self.task = check_task(task)
+        self.render_size = render_size
+        self._env = make_env(task, obs_mode="rgb+state" if render_size else "state", size=render_size or 128,
+                             backend=backend)
+        self.env = self._env.unwrapped
+        limit = int(self._env.spec.max_episode_steps or 50)
+        self.horizon = int(horizon or limit)
+        if not 1 <= self.horizon <= limit:
+            raise ValueError(f"horizon must be in [1, {limit}] for {task}, got {self.horizon}")
+        self.terminate_on_success = terminate_on_success
+        space = self._env.observation_space["state"] if render_size else self._env.observation_space
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (int(space.shape[-1]),), np.float32)
+        act = self._env.action_space
+        self.action_space = gym.spaces.Box(act.low.reshape(-1), act.high.reshape(-1), dtype=np.float32)
+        self.stage_spec: StageSpec = stage_spec(task)
+        self._probes = ManiSkillProbeReader(self.env, task)
+        self._tracker = StageTracker(self.stage_spec)
+        self._rng = np.random.default_rng(0)
+        self._frame: np.ndarray | None = None
+        self._t = 0
+
+    def _observe(self, obs) -> np.ndarray:
+        if self.render_size:
+            self._frame = obs["sensor_data"][CAMERA]["rgb"][0].detach().cpu().numpy().astype(np.uint8)
+            obs = obs["state"]
+        return obs[0].detach().cpu().numpy().astype(np.float32)
+
+    def render_camera(self, camera: str, size: int) -> np.ndarray:
+        if camera != CAMERA or size != self.render_size:
+            raise ValueError(f"{self.task}: renders {CAMERA!r} at {self.render_size}px; "
+                             f"asked for {camera!r} at {size}px")
+        assert self._frame is not None, "reset() first"
+        return self._frame
+
+    def reset(self, *, seed: int | None = None, options=None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._t = 0
+        obs, _ = self._env.reset(seed=int(self._rng.integers(2**31)))
+        probe = self._probes.read(after_reset=True)
+        stage = self._tracker.reset(probe)
+        return self._observe(obs), {"is_success": False, "truth_stage": stage, "truth_grasp": probe.grasp}
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float32).reshape(1, -1), self.action_space.low,
+                         self.action_space.high)
+        obs, reward, _, _, info = self._env.step(action)
+        self._t += 1
+        success = bool(info["success"][0])
+        probe = self._probes.read()
+        out = {"is_success": success, "truth_stage": self._tracker.update(probe), "truth_grasp": probe.grasp}
+        terminated = self.terminate_on_success and success
+        return self._observe(obs), float(reward[0]), terminated, self._t >= self.horizon, out
+
+    def close(self) -> None:
+        self._env.close()
