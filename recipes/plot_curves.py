@@ -95,8 +95,9 @@ def summary_rows(groups: dict[tuple[str, str], list[Run]]) -> list[dict]:
     return rows
 
 
-def write_table(rows: list[dict], md_path: Path, csv_path: Path) -> None:
-    lines = ["| task | reward | seeds | steps | final success | best success |", "|---|---|---|---|---|---|"]
+def write_table(rows: list[dict], md_path: Path, csv_path: Path, metric: str = "eval_success_rate") -> None:
+    name = "success" if metric == "eval_success_rate" else metric
+    lines = [f"| task | reward | seeds | steps | final {name} | best {name} |", "|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['task']} | {LABELS.get(r['reward'], r['reward'])} | {r['seeds']} | {r['steps']} | "
                      f"{r['final_mean']:.2f} ± {r['final_std']:.2f} | {r['best_mean']:.2f} ± {r['best_std']:.2f} |")
@@ -156,7 +157,7 @@ def main(argv=None) -> list[dict]:
     groups = group(runs)
     rows = summary_rows(groups)
     plot(groups, out / "curves.png", args.metric)
-    write_table(rows, out / "summary.md", out / "summary.csv")
+    write_table(rows, out / "summary.md", out / "summary.csv", args.metric)
     print((out / "summary.md").read_text(), end="")
     print(f"curves: {out / 'curves.png'}\ntable: {out / 'summary.md'} (+ summary.csv)")
     return rows
