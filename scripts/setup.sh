@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 
 VENV=.venv
 STAMP=$VENV/.stdr-installed
-EXTRAS=${STDR_EXTRAS:-dev,maniskill}
+EXTRAS=${STDR_EXTRAS:-dev,maniskill,kitchen}
 
 find_python312() {
   local candidates=(python3.12)

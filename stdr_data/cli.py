@@ -2,6 +2,7 @@
 
     stdr-data convert metaworld --task drawer-open-v3 --episodes 30 --negatives 5 --out DIR
     stdr-data convert maniskill --task PushCube-v1 --episodes 30 --negatives 5 --out DIR
+    stdr-data convert kitchen --minari D4RL/kitchen/complete-v2 --out DIR
     stdr-data info DIR
     stdr-data annotate DIR --annotator {vlm,oracle,changepoint,sarm} [--vlm-url URL --model NAME]
     stdr-data annotate-eval DIR [DIR ...] [--annotation NAME] [--out report.json]
@@ -67,6 +68,20 @@ def _add_convert(sub) -> None:
     group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
     ms.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    kt = sources.add_parser("kitchen", help="Franka Kitchen demos from a Minari dataset (the kitchen extra)",
+                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    kt.add_argument("--minari", required=True, help="Minari dataset id in the local store (e.g. "
+                    "D4RL/kitchen/complete-v2) or a dataset folder")
+    kt.add_argument("--out", type=Path, required=True, help="output dataset directory")
+    kt.add_argument("--tasks", nargs="+", default=None, help="sub-tasks in order (default: the dataset's)")
+    kt.add_argument("--size", type=int, default=128, help="image height and width in pixels")
+    kt.add_argument("--max-episodes", type=int, default=None, help="convert only the first N episodes")
+    kt.add_argument("--vcodec", default=None)
+    group = kt.add_mutually_exclusive_group()
+    group.add_argument("--resume", action="store_true", help="continue an interrupted conversion")
+    group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
+    kt.add_argument("--no-progress", action="store_true", help="no progress bar")
+
     vid = sources.add_parser("video", help="a folder of video clips, one episode each",
                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     vid.add_argument("--videos", type=Path, required=True, help="folder of .mp4/.webm clips")
@@ -114,6 +129,19 @@ def _run_convert_maniskill(args) -> int:
     out = convert_maniskill(config, args.out, episodes=args.episodes, negatives=args.negatives, seed=args.seed,
                             resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
                             progress=not args.no_progress, background_writer=not args.inline_writer)
+    print(format_summary(dataset_summary(out)))
+    return 0
+
+
+def _run_convert_kitchen(args) -> int:
+    from stdr_data.convert import convert_kitchen
+    from stdr_data.info import dataset_summary, format_summary
+    from stdr_data.sources.kitchen import KitchenMinariConfig
+
+    config = KitchenMinariConfig(dataset=args.minari, tasks=tuple(args.tasks) if args.tasks else None, size=args.size,
+                                 max_episodes=args.max_episodes)
+    out = convert_kitchen(config, args.out, resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
+                          progress=not args.no_progress)
     print(format_summary(dataset_summary(out)))
     return 0
 
@@ -226,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run_convert_metaworld(args)
         if args.command == "convert" and args.source == "maniskill":
             return _run_convert_maniskill(args)
+        if args.command == "convert" and args.source == "kitchen":
+            return _run_convert_kitchen(args)
         if args.command == "convert":
             return _run_convert_other(args)
         if args.command == "info":

@@ -95,6 +95,22 @@ def convert_maniskill(config, out: Path, *, episodes: int = 30, negatives: int =
                     background_writer=background_writer, policy_episodes=policy_episodes, policy_name=policy_name)
 
 
+def convert_kitchen(config, out: Path, *, resume: bool = False, overwrite: bool = False,
+                    vcodec: str | None = None, progress: bool = True, background_writer: bool = True) -> Path:
+    """Replay a Minari Franka Kitchen dataset (`stdr_data.sources.kitchen.KitchenMinariConfig`) into a
+    LeRobot dataset: every episode rendered, truth stages from the completed sub-tasks."""
+    from stdr_data.sources import kitchen
+
+    source = kitchen.KitchenMinariSource(config)
+    settings = {"platform": kitchen.PLATFORM, "dataset": str(config.dataset), "tasks": list(source.tasks),
+                "size": config.size, "max_episodes": config.max_episodes, "cameras": list(config.cameras),
+                "dataset_episodes": source.num_episodes}
+    return _convert(lambda: source, settings, kitchen.PLATFORM, kitchen.ROBOT_TYPE, config, out,
+                    episodes=source.num_episodes, negatives=0, seed=0, resume=resume, overwrite=overwrite,
+                    vcodec=vcodec, progress=progress, background_writer=background_writer, policy_episodes=0,
+                    policy_name=None)
+
+
 def _convert(make_source, settings: dict, platform: str, robot_type: str, config, out: Path, *, episodes: int,
              negatives: int, seed: int, resume: bool, overwrite: bool, vcodec: str | None, progress: bool,
              background_writer: bool, policy_episodes: int, policy_name: str | None) -> Path:
@@ -142,6 +158,7 @@ def _record_episodes(source: MetaWorldSource, writer: StagedDatasetWriter, datas
         t0 = time.perf_counter()
         episode = {"expert": source.expert_episode, "random": source.random_episode, "policy": source.policy_episode}
         ep = episode[kind](seed, slot)
+        kind = ep.kind  # a replayed demo that fails is stored as a failure
         retries += ep.retries
         record = {
             "kind": kind, "slot": slot, "seed": ep.seed, "retries": ep.retries, "success": ep.succeeded,

@@ -44,8 +44,21 @@ class CameraRenderer:
     interpreter exits.
     """
 
-    def __init__(self, model: mujoco.MjModel, cameras: list[str], height: int, width: int) -> None:
-        self.cameras = check_cameras(model, list(cameras), "this model")
+    def __init__(self, model: mujoco.MjModel, cameras: list[str], height: int, width: int,
+                 free_cameras: dict[str, dict] | None = None) -> None:
+        """`free_cameras`: name -> {lookat, distance, azimuth, elevation}, viewpoints that are not
+        cameras of the model (Franka Kitchen's model has none looking at the scene)."""
+        self.free = {}
+        for name, view in (free_cameras or {}).items():
+            cam = mujoco.MjvCamera()
+            cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+            cam.lookat[:] = view["lookat"]
+            cam.distance, cam.azimuth, cam.elevation = view["distance"], view["azimuth"], view["elevation"]
+            self.free[name] = cam
+        named = [c for c in cameras if c not in self.free]
+        if named or not cameras:
+            check_cameras(model, named, "this model")
+        self.cameras = list(cameras)
         self.height, self.width = check_size(height), check_size(width)
         model.vis.global_.offwidth = width
         model.vis.global_.offheight = height
@@ -67,7 +80,7 @@ class CameraRenderer:
         """One upright HxWx3 uint8 image per camera (fresh arrays, safe to keep)."""
         images = {}
         for cam in self.cameras:
-            self._renderer.update_scene(data, camera=cam)
+            self._renderer.update_scene(data, camera=self.free.get(cam, cam))
             img = self._renderer.render()
             images[cam] = np.ascontiguousarray(img[::-1, ::-1]) if cam in ROTATED_CAMERAS else img.copy()
         return images

@@ -1,0 +1,185 @@
+"""Franka Kitchen (gymnasium-robotics FrankaKitchen-v1) demos from Minari datasets -> LeRobot datasets.
+
+The paper's kitchen demos are D4RL's (in Minari: D4RL/kitchen/complete-v2, partial-v2, mixed-v2).
+Minari stores observations, not frames: each recorded state is restored into the simulator and
+rendered from a fixed overview camera (gymnasium-robotics' default viewpoint), with the one tuned
+MuJoCo renderer. The state is recovered from the 59-d observation (robot qpos 9 | robot qvel 9 |
+object qpos 21 | object qvel 20); FrankaKitchen-v1 adds small observation noise (1% of the robot's
+noise amplitude, 0.05% of the objects'), far below what shows in a 128x128 image. Truth stages
+come from which sub-tasks are complete (stdr_data.stages.kitchen); an episode that completes all of
+its sub-tasks is an expert demo, one that does not is stored as a failure.
+
+    stdr-data convert kitchen --minari D4RL/kitchen/complete-v2 --out data/kitchen-complete
+    stdr-data convert kitchen --minari path/to/dataset --tasks microwave kettle --out data/kitchen-mk
+
+Minari downloads datasets where the machine reaches its hub (`minari download D4RL/kitchen/complete-v2`);
+here only datasets already in the local Minari store (or a dataset folder) can be read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from stdr_data.render import CameraRenderer, check_size
+from stdr_data.sources.episode import Episode
+from stdr_data.stages import StageSpec, StageTracker
+from stdr_data.stages.kitchen import check_tasks, completed, stage_spec
+
+PLATFORM = "kitchen"
+ROBOT_TYPE = "franka"
+CAMERA = "overview"
+ENV_ID = "FrankaKitchen-v1"
+N_ROBOT, N_OBJECT_QPOS = 9, 21
+
+
+def overview_camera() -> dict:
+    from gymnasium_robotics.envs.franka_kitchen.franka_env import DEFAULT_CAMERA_CONFIG
+
+    return {k: np.asarray(v) if k == "lookat" else float(v) for k, v in DEFAULT_CAMERA_CONFIG.items()}
+
+
+def state_from_observation(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos 30, qvel 29) of the kitchen model from a FrankaKitchen-v1 observation (59)."""
+    obs = np.asarray(obs, dtype=np.float64)
+    if obs.shape[-1] != 59:
+        raise ValueError(f"expected FrankaKitchen-v1's 59-d observation, got shape {obs.shape}")
+    r, o = N_ROBOT, N_OBJECT_QPOS
+    qpos = np.concatenate([obs[..., :r], obs[..., 2 * r : 2 * r + o]], axis=-1)
+    qvel = np.concatenate([obs[..., r : 2 * r], obs[..., 2 * r + o :]], axis=-1)
+    return qpos, qvel
+
+
+def load_minari(dataset: str | Path):
+    """A Minari dataset from a folder (holding data/) or an id in the local Minari store."""
+    import minari
+
+    path = Path(dataset)
+    if path.exists():
+        from minari.dataset.minari_dataset import MinariDataset
+
+        return MinariDataset(path / "data" if (path / "data").is_dir() else path)
+    try:
+        return minari.load_dataset(str(dataset))
+    except Exception as e:  # minari raises FileNotFoundError or its own errors for a missing id
+        raise FileNotFoundError(f"Minari dataset {dataset!r} is not in the local Minari store ({e}); download it "
+                                f"where the hub is reachable (`minari download {dataset}`) or pass its folder") from e
+
+
+def dataset_tasks(ds) -> tuple[str, ...] | None:
+    """The sub-tasks the dataset's env was made with (`tasks_to_complete`), when Minari recorded them."""
+    spec = getattr(ds, "spec", None)
+    env_spec = getattr(spec, "env_spec", None)
+    kwargs = getattr(env_spec, "kwargs", None) or {}
+    tasks = kwargs.get("tasks_to_complete")
+    return tuple(tasks) if tasks else None
+
+
+@dataclass(frozen=True)
+class KitchenMinariConfig:
+    dataset: str  # Minari id or folder
+    tasks: tuple[str, ...] | None = None  # default: the dataset's tasks_to_complete
+    size: int = 128
+    max_episodes: int | None = None
+
+    @property
+    def task(self) -> str:
+        return "kitchen-" + Path(str(self.dataset)).name
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return (CAMERA,)
+
+    def __post_init__(self) -> None:
+        check_size(self.size)
+        if self.tasks is not None:
+            check_tasks(self.tasks)
+
+
+class KitchenMinariSource:
+    """Replays a Minari kitchen dataset's episodes in the simulator, one `expert_episode(slot)` each."""
+
+    def __init__(self, config: KitchenMinariConfig) -> None:
+        import gymnasium as gym
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        self.config = config
+        self.dataset = load_minari(config.dataset)
+        tasks = config.tasks or dataset_tasks(self.dataset)
+        if not tasks:
+            raise ValueError(f"{config.dataset}: the dataset does not record its tasks_to_complete; pass --tasks")
+        self.tasks = check_tasks(tasks)
+        self.spec: StageSpec = stage_spec(self.tasks)
+        self.gym_env = gym.make(ENV_ID, tasks_to_complete=list(self.tasks))
+        self.env = self.gym_env.unwrapped
+        self.fps = int(round(1.0 / self.env.robot_env.dt))  # 12.5 Hz control, stored as 12 fps
+        self.renderer = CameraRenderer(self.env.model, [CAMERA], config.size, config.size,
+                                       free_cameras={CAMERA: overview_camera()})
+        self.episode_ids = sorted(int(i) for i in self.dataset.episode_indices)
+        if config.max_episodes is not None:
+            self.episode_ids = self.episode_ids[: config.max_episodes]
+        if not self.episode_ids:
+            raise ValueError(f"{config.dataset}: no episodes")
+        self.num_episodes = len(self.episode_ids)
+
+    @property
+    def state_dim(self) -> int:
+        return 59
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.gym_env.action_space.shape[0])
+
+    def _render(self, obs: np.ndarray) -> np.ndarray:
+        import mujoco
+
+        data = self.env.data
+        data.qpos[:], data.qvel[:] = state_from_observation(obs)
+        mujoco.mj_forward(self.env.model, data)
+        return self.renderer.render(data)[CAMERA]
+
+    def expert_episode(self, base_seed: int, slot: int) -> Episode:
+        """The slot-th episode of the dataset (`seed` = its Minari episode id)."""
+        ep_id = self.episode_ids[slot]
+        data = next(iter(self.dataset.iterate_episodes([ep_id])))
+        obs = data.observations["observation"] if isinstance(data.observations, dict) else data.observations
+        obs, actions = np.asarray(obs), np.asarray(data.actions)
+        n = len(actions)
+        if len(obs) != n + 1:
+            raise ValueError(f"{self.config.dataset} episode {ep_id}: {len(obs)} observations for {n} actions "
+                             "(expected one more observation than actions)")
+        qpos, _ = state_from_observation(obs)
+        done = np.array([completed(q, self.tasks) for q in qpos])
+        success = done[1:] == len(self.tasks)
+        ep = Episode(kind="expert" if success.any() else "failure", seed=ep_id, task=self.spec.instruction,
+                     images={CAMERA: []})
+        tracker = StageTracker(self.spec)
+        stage = tracker.reset(qpos[0])
+        for t in range(n):
+            ep.images[CAMERA].append(self._render(obs[t]))
+            ep.state.append(obs[t].astype(np.float32))
+            ep.action.append(actions[t].astype(np.float32))
+            ep.reward.append(float(np.asarray(data.rewards)[t]))
+            ep.success.append(bool(success[t]))
+            ep.truth_stage.append(stage)
+            ep.truth_grasp.append(False)  # no grasp labels for the kitchen
+            stage = tracker.update(qpos[t + 1])
+        return ep
+
+    def random_episode(self, base_seed: int, slot: int) -> Episode:
+        raise ValueError("a Minari kitchen conversion has no random rollouts (--negatives 0)")
+
+    policy_episode = random_episode
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.gym_env.close()
+
+    def __enter__(self) -> KitchenMinariSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

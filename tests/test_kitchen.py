@@ -1,0 +1,100 @@
+"""Franka Kitchen from Minari: a tiny dataset written by minari's own DataCollector on the real
+FrankaKitchen-v1, converted by replaying its states into a LeRobot dataset with truth stages."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+if importlib.util.find_spec("minari") is None or importlib.util.find_spec("jax") is None:
+    pytest.skip("the kitchen extra is not installed (pip install -e '.[kitchen]')", allow_module_level=True)
+
+DATASET_ID = "stdr-test/kitchen-tiny-v0"
+
+# Written in a subprocess: minari reads MINARI_DATASETS_PATH when it is imported.
+WRITER = r"""
+import sys
+import gymnasium as gym, gymnasium_robotics, numpy as np
+from minari import DataCollector
+from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+gym.register_envs(gymnasium_robotics)
+env = DataCollector(gym.make("FrankaKitchen-v1", tasks_to_complete=["microwave", "kettle"], max_episode_steps=12))
+# episode 0 completes the microwave only (a failure); episode 1 completes both at step 4 (a success)
+for ep, done in enumerate([["microwave"], ["microwave", "kettle"]]):
+    env.reset(seed=ep)
+    for t in range(12):
+        if t == 4:
+            for task in done:  # put the objects at their goal: what a demo would have done
+                env.unwrapped.data.qpos[OBS_ELEMENT_INDICES[task]] = OBS_ELEMENT_GOALS[task]
+        _, _, term, trunc, _ = env.step(np.zeros(9))
+        if term or trunc:
+            break
+env.create_dataset(dataset_id=sys.argv[1], algorithm_name="scripted", code_permalink="none", author="stdr",
+                   author_email="none", description="stdr test")
+"""
+
+
+@pytest.fixture(scope="module")
+def minari_store(tmp_path_factory):
+    store = tmp_path_factory.mktemp("minari")
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(store)}
+    subprocess.run([sys.executable, "-c", WRITER, DATASET_ID], env=env, check=True, capture_output=True)
+    return store
+
+
+def test_minari_round_trip_with_truth_stages(minari_store, tmp_path, monkeypatch):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from stdr_data.cli import main
+    from stdr_data.info import dataset_summary
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_store))
+    out = tmp_path / "kitchen"
+    assert main(["convert", "kitchen", "--minari", DATASET_ID, "--out", str(out), "--size", "64", "--no-progress"]) == 0
+    s = dataset_summary(out)
+    assert s["platform"] == "kitchen" and s["stage_names"] == ["microwave", "kettle"]
+    assert s["episodes_by_kind"] == {"failure": 1, "expert": 1}, "episodes that do not finish are failures"
+    assert s["cameras"] == {"overview": [64, 64]} and s["fps"] == 12
+    ds = LeRobotDataset("local/kitchen", root=out)
+    stages = np.asarray(ds.hf_dataset["truth.stage_index"]).reshape(-1)
+    success = np.asarray(ds.hf_dataset["next.success"]).reshape(-1)
+    episodes = np.asarray(ds.hf_dataset["episode_index"]).reshape(-1)
+    # episode 0: the microwave is at its goal from the 6th observation on (set before the 5th step)
+    assert stages[episodes == 0].tolist() == [0] * 5 + [1] * 7 and not success[episodes == 0].any()
+    # episode 1: both done by the 5th step, which ends the episode: its last frame is the success
+    assert stages[episodes == 1].tolist() == [0] * 5 and success[episodes == 1].tolist() == [False] * 4 + [True]
+    frame = ds[0]
+    assert frame["observation.state"].shape[-1] == 59 and frame["action"].shape[-1] == 9
+    assert float(frame["observation.images.overview"].std()) > 0.05, "the kitchen rendered, not a blank image"
+    assert main(["convert", "kitchen", "--minari", DATASET_ID, "--out", str(out), "--no-progress"]) == 2, \
+        "an existing output is never clobbered silently"
+
+
+def test_missing_dataset_and_tasks_are_clear_errors(tmp_path, monkeypatch, capsys):
+    from stdr_data.cli import main
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    assert main(["convert", "kitchen", "--minari", "D4RL/kitchen/complete-v2", "--out", str(tmp_path / "o")]) == 2
+    assert "minari download D4RL/kitchen/complete-v2" in capsys.readouterr().err
+    assert main(["convert", "kitchen", "--minari", "x", "--tasks", "toaster", "--out", str(tmp_path / "o")]) == 2
+    assert "toaster" in capsys.readouterr().err
+
+
+def test_stage_rules_follow_frankakitchen_completion():
+    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+
+    from stdr_data.stages.kitchen import completed, stage_spec
+
+    qpos = np.zeros(30)
+    tasks = ("microwave", "kettle", "light switch")
+    assert completed(qpos, tasks) == 0
+    qpos[OBS_ELEMENT_INDICES["kettle"]] = OBS_ELEMENT_GOALS["kettle"]
+    assert completed(qpos, tasks) == 0, "sub-tasks count in order"
+    qpos[OBS_ELEMENT_INDICES["microwave"]] = OBS_ELEMENT_GOALS["microwave"] + 0.2  # within BONUS_THRESH (0.3)
+    assert completed(qpos, tasks) == 2
+    assert stage_spec(tasks).num_stages == 3
