@@ -1,5 +1,6 @@
-"""Simulator experts (MetaWorld, ManiSkill) -> LeRobot dataset with truth labels: the episode plan,
-progress, and metadata."""
+"""Simulator episodes -> LeRobot dataset with truth labels: the episode plan, the journaled and
+resumable recording, and metadata. MetaWorld and ManiSkill record scripted experts, random and
+policy rollouts; Franka Kitchen replays the demos of a Minari dataset."""
 
 from __future__ import annotations
 
@@ -143,7 +144,7 @@ def _convert(make_source, settings: dict, platform: str, robot_type: str, config
                           finish=_finish(source.spec, source.fps, source_meta))
 
 
-def _record_episodes(source: MetaWorldSource, writer: StagedDatasetWriter, dataset: AppenderProcess,
+def _record_episodes(source, writer: StagedDatasetWriter, dataset: AppenderProcess,
                      plan: list[tuple[str, str, int]], seed: int, progress: bool) -> None:
     """Append every planned episode in order: journaled ones are replayed, the others simulated."""
     done = writer.completed()

@@ -36,7 +36,7 @@ STDR_VARIANTS: dict[str, dict] = {
 ENV_REWARDS = ("sparse", "dense")
 GOAL_REWARDS = ("vip", "liv")  # baselines (stdr_models.goal_reward), checkpoints from recipes.train_goal_reward
 REWARDS = (*STDR_VARIANTS, *ENV_REWARDS, *GOAL_REWARDS)
-PLATFORMS = ("metaworld", "maniskill")
+PLATFORMS = ("metaworld", "maniskill", "kitchen")  # kitchen tasks: sub-tasks joined by commas
 
 
 def check_reward(reward: str) -> str:
@@ -67,6 +67,10 @@ class EnvSpec:
 
             return ManiSkillTaskEnv(self.task, horizon=self.horizon, terminate_on_success=terminate_on_success,
                                     render_size=render_size)
+        if self.env == "kitchen":
+            from stdr_data.sources.kitchen import KitchenTaskEnv
+
+            return KitchenTaskEnv(self.task.split(","), horizon=self.horizon, terminate_on_success=terminate_on_success)
         from stdr_data.sources.metaworld import MetaWorldTaskEnv
 
         return MetaWorldTaskEnv(self.task, horizon=self.horizon, terminate_on_success=terminate_on_success)

@@ -98,3 +98,35 @@ def test_stage_rules_follow_frankakitchen_completion():
     qpos[OBS_ELEMENT_INDICES["microwave"]] = OBS_ELEMENT_GOALS["microwave"] + 0.2  # within BONUS_THRESH (0.3)
     assert completed(qpos, tasks) == 2
     assert stage_spec(tasks).num_stages == 3
+
+
+def test_dense_reward_rises_on_a_scripted_approach():
+    """Differential IK moves the end effector to the microwave handle: the dense reward rises; with
+    the door at its goal the first sub-task is done, the stage advances and the reward passes 1/K."""
+    import mujoco
+    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+
+    from stdr_models.envs import EnvSpec
+
+    env = EnvSpec("kitchen", "microwave,kettle", horizon=60).make()
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (59,) and info["truth_stage"] == 0
+    m, d = env.env.model, env.env.data
+    ee = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "end_effector")
+    handle = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "microhandle_site")].copy()
+    target = handle + np.array([0.0, -0.12, 0.0])  # in front of the handle
+    rewards = [env.dense_reward()]
+    for _ in range(30):
+        jac = np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jac, None, ee)
+        v = np.clip(4.0 * (target - d.site_xpos[ee]), -0.5, 0.5)
+        qd = jac[:, :7].T @ np.linalg.solve(jac[:, :7] @ jac[:, :7].T + 1e-3 * np.eye(3), v)
+        _, r, terminated, truncated, info = env.step(np.concatenate([np.clip(qd, -1, 1), [1.0, 1.0]]))
+        rewards.append(r)
+    assert np.linalg.norm(d.site_xpos[ee] - target) < 0.05
+    assert rewards[-1] > rewards[0] + 0.05 and min(rewards) >= 0.0 and max(rewards) < 0.5
+    d.qpos[OBS_ELEMENT_INDICES["microwave"]] = OBS_ELEMENT_GOALS["microwave"]
+    _, r, _, _, info = env.step(np.zeros(9))
+    assert info["truth_stage"] == 1 and r >= 0.5 and not info["is_success"]
+    assert env.render_camera("overview", 32).shape == (32, 32, 3)
+    env.close()

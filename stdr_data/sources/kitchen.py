@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 from stdr_data.render import CameraRenderer, check_size
@@ -183,3 +184,99 @@ class KitchenMinariSource:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# The site each sub-task's object is handled at (the end effector's target for the reach term).
+TASK_SITES = {"microwave": "microhandle_site", "kettle": "kettle_site", "light switch": "light_site",
+              "slide cabinet": "slide_site", "hinge cabinet": "hinge_site2", "bottom burner": "knob2_site",
+              "top burner": "knob4_site"}
+
+
+def kitchen_dense_reward(ee: np.ndarray, sites: dict[str, np.ndarray], qpos: np.ndarray,
+                         tasks: tuple[str, ...]) -> float:
+    """Human-Dense for Franka Kitchen (the paper wrote its own; D4RL's reward is sparse), in [0, 1]:
+    (k + 0.5 * reach + 0.5 * move) / K with k the sub-tasks done in order, reach = 1 - tanh(5 * |ee -
+    the current sub-task's handle site|) and move = 1 - tanh(5 * distance of its object joints to
+    their goal). Each term rises monotonically as the arm approaches and moves the object, and a
+    finished sub-task is worth more than any progress on the next."""
+    from stdr_data.stages.kitchen import completed, task_distance
+
+    k = completed(qpos, tasks)
+    if k == len(tasks):
+        return 1.0
+    task = tasks[k]
+    reach = 1.0 - np.tanh(5.0 * float(np.linalg.norm(ee - sites[task])))
+    move = 1.0 - np.tanh(5.0 * task_distance(qpos, task))
+    return float((k + 0.5 * reach + 0.5 * move) / len(tasks))
+
+
+class KitchenTaskEnv(gym.Env):
+    """FrankaKitchen-v1 for RL, like MetaWorldTaskEnv: the 59-d state observation, the dense reward
+    above (`reward_scale` 1), `info["is_success"]` when every sub-task is done, the truth stage
+    (evaluation only), a horizon, and episodes that end at success. MuJoCo renders on demand through
+    the one tuned renderer; `render_camera` gives the overview camera the converter records."""
+
+    reward_scale = 1.0
+
+    def __init__(self, tasks: tuple[str, ...] | list[str], horizon: int | None = None,
+                 terminate_on_success: bool = True) -> None:
+        import gymnasium_robotics
+        import mujoco
+
+        gym.register_envs(gymnasium_robotics)
+        self.tasks = check_tasks(tuple(tasks))
+        self._env = gym.make(ENV_ID, tasks_to_complete=list(self.tasks), terminate_on_tasks_completed=False)
+        self.env = self._env.unwrapped
+        limit = int(self._env.spec.max_episode_steps or 280)
+        self.horizon = int(horizon or limit)
+        if not 1 <= self.horizon <= limit:
+            raise ValueError(f"horizon must be in [1, {limit}], got {self.horizon}")
+        self.terminate_on_success = terminate_on_success
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (59,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self._env.action_space.shape[0],), np.float32)
+        self.stage_spec: StageSpec = stage_spec(self.tasks)
+        self._tracker = StageTracker(self.stage_spec)
+        model = self.env.model
+        self._ee = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "end_effector")
+        self._sites = {t: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, TASK_SITES[t]) for t in self.tasks}
+        self._renderer: CameraRenderer | None = None
+        self._rng = np.random.default_rng(0)
+        self._t = 0
+
+    def dense_reward(self) -> float:
+        d = self.env.data
+        return kitchen_dense_reward(d.site_xpos[self._ee], {t: d.site_xpos[i] for t, i in self._sites.items()},
+                                    d.qpos, self.tasks)
+
+    def render_camera(self, camera: str, size: int) -> np.ndarray:
+        if camera != CAMERA:
+            raise ValueError(f"the kitchen renders the {CAMERA!r} camera, not {camera!r}")
+        if self._renderer is None or self._renderer.height != size:
+            if self._renderer is not None:
+                self._renderer.close()
+            self._renderer = CameraRenderer(self.env.model, [CAMERA], size, size,
+                                            free_cameras={CAMERA: overview_camera()})
+        return self._renderer.render(self.env.data)[CAMERA]
+
+    def reset(self, *, seed: int | None = None, options=None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._t = 0
+        obs, _ = self._env.reset(seed=int(self._rng.integers(2**31)))
+        stage = self._tracker.reset(self.env.data.qpos.copy())
+        return obs["observation"].astype(np.float32), {"is_success": False, "truth_stage": stage, "truth_grasp": False}
+
+    def step(self, action):
+        obs, _, _, _, _ = self._env.step(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
+        self._t += 1
+        qpos = self.env.data.qpos.copy()
+        success = completed(qpos, self.tasks) == len(self.tasks)
+        info = {"is_success": success, "truth_stage": self._tracker.update(qpos), "truth_grasp": False}
+        terminated = self.terminate_on_success and success
+        return obs["observation"].astype(np.float32), self.dense_reward(), terminated, self._t >= self.horizon, info
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self._env.close()
