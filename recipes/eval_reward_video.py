@@ -12,7 +12,8 @@ Real failures do not come with the data, so they are built from each successful 
 Rewards are per frame from each method's online API, without any success signal; VIP's is the
 value -||φ(o_t) - φ(g)|| (its reward is that value's change). Every method's curves are min-max
 normalised over all its clips so the methods share an axis. Writes reward_video.png and
-reward_video.json (final normalised reward on successes vs failures, value-order correlation).
+reward_video.json (final normalised reward on successes vs failures and the AUROC separating them
+by it, value-order correlation, per clip).
 """
 
 from __future__ import annotations
@@ -80,6 +81,7 @@ def main(argv=None) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from recipes.eval_reward import auroc
     from stdr_data.dataclass_cli import parse_dataclass
     from stdr_data.sources.video import decode, find_clips
     from stdr_models.goal_reward import GoalReward
@@ -142,7 +144,12 @@ def main(argv=None) -> dict:
             "final_failure_mean": float(np.mean([norm(y)[-1] for _, y in curves[name]["failure"]])),
             "voc_success_mean": float(np.mean([spearman(y) for _, y in curves[name]["success"]])),
             "voc_failure_mean": float(np.mean([spearman(y) for _, y in curves[name]["failure"]])),
+            # success vs failure clips by their final (normalised) reward: 1.0 = every success ends higher
+            "auroc_final": auroc(np.array([norm(y)[-1] for _, y in curves[name]["success"]]),
+                                 np.array([norm(y)[-1] for _, y in curves[name]["failure"]])),
             "clips": [c for c, _ in curves[name]["success"]],
+            "per_clip": {label: {"final": float(norm(y)[-1]), "voc": spearman(y)}
+                         for kind in ("success", "failure") for label, y in curves[name][kind]},
         }
     fig.tight_layout()
     args.out.mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,10 @@ def test_reward_video_comparison(tiny_model, tmp_path):
     for s in summary.values():
         assert s["clips"] == clips
         assert 0.0 <= s["final_success_mean"] <= 1.0 and 0.0 <= s["final_failure_mean"] <= 1.0
-        assert -1.0 <= s["voc_success_mean"] <= 1.0
+        assert -1.0 <= s["voc_success_mean"] <= 1.0 and 0.0 <= s["auroc_final"] <= 1.0
+        assert set(s["per_clip"]) == {"close_05.mp4", "close_05.mp4 truncated", "close_05.mp4 reversed"}
+        finals = [c["final"] for c in s["per_clip"].values()]
+        assert np.isclose(s["final_success_mean"], s["per_clip"]["close_05.mp4"]["final"]) and max(finals) <= 1.0
     assert (tmp_path / "out" / "reward_video.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "out" / "reward_video.json").read_text())
     assert np.isclose(saved["VIP"]["voc_success_mean"], summary["VIP"]["voc_success_mean"])
