@@ -41,7 +41,7 @@ class CameraFrameWrapper(gym.Wrapper):
         from stdr_data.render import CameraRenderer
 
         base = self.env.unwrapped
-        if hasattr(base, "render_camera"):  # envs that render their own cameras (ManiSkill's sensors)
+        if hasattr(base, "render_camera"):  # envs that render their own cameras (ManiSkill, Franka Kitchen)
             return base.render_camera(self.camera, self.size)
         if self._renderer is None:  # created in the process that steps the env (GL contexts are per process)
             self._renderer = CameraRenderer(base.model, [self.camera], self.size, self.size)
