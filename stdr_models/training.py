@@ -90,7 +90,11 @@ def train_stdr(cfg: STDRConfig, episodes: list[EpisodeData], *, device: str = "c
     rng = np.random.default_rng(cfg.seed)
 
     all_feats = np.concatenate([e.feats["plain"] for e in experts])
-    mean, std = all_feats.mean(0), all_feats.std(0) + 1e-5
+    mean, std = all_feats.mean(0), all_feats.std(0)
+    # Features (nearly) constant on the experts (a ReLU channel that never fires on a fixed camera's
+    # demos) would blow up under a plain 1/std: random and policy frames land 1e5 sigmas out and the
+    # VAE overflows. Floor each std at a tenth of the typical one.
+    std = np.maximum(std, max(0.1 * float(np.median(std)), 1e-5))
     labels = [_targets(e, cfg) for e in experts]
     wins = [windows((e.feats["plain"] - mean) / std, cfg.window) for e in experts]
     neg_wins = [windows((e.feats["plain"] - mean) / std, cfg.window) for e in negatives]

@@ -112,6 +112,26 @@ def test_checkpoint_layout_and_calibration(tiny_model):
     assert report["delta"] >= 2 * report["vae_error_expert_q99"] > 0
 
 
+def test_training_survives_features_constant_on_the_experts(tiny_model):
+    """A feature channel that never fires on the demos but does on the negatives (seen on ManiSkill's
+    fixed camera) must not blow the normalisation up: every loss stays finite, delta too."""
+    import dataclasses
+
+    from stdr_models.modeling_stdr import load_config
+    from stdr_models.training import train_stdr
+
+    path, eps, _, _ = tiny_model
+    edited = []
+    for e in eps:
+        feats = {v: f.copy() for v, f in e.feats.items()}
+        for f in feats.values():
+            f[:, :8] = 0.0 if e.kind == "expert" else 50.0
+        edited.append(dataclasses.replace(e, feats=feats))
+    model, report = train_stdr(load_config(path), edited, steps=5, progress=False)
+    assert all(np.isfinite(v) for h in report["history"] for v in h.values())
+    assert np.isfinite(report["delta"]) and torch.isfinite(model.feat_std).all()
+
+
 def test_online_reward_matches_batch_scoring_and_is_deterministic(tiny_model, pick_place_dataset):
     from stdr_data.annotate.frames import DatasetFrames
     from stdr_models.features import windows
