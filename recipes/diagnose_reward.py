@@ -48,7 +48,7 @@ def diagnose(run: Path, checkpoint: str = "last", episodes: int = 3, seed: int =
     with (run / f"{checkpoint}_vecnormalize.pkl").open("rb") as f:
         norm = pickle.load(f)
     reward = load_stdr_reward(args.reward, reward_checkpoint or args.reward_checkpoint, device=device)
-    base = EnvSpec(args.env, args.task, args.horizon).make()
+    base = EnvSpec(args.env, args.task, args.horizon).make(truth=True)
     scale = float(getattr(base, "reward_scale", 1.0))
     env = CameraFrameWrapper(base, reward.config.camera, args.render_size or reward.image_size)
     out = []

@@ -143,7 +143,7 @@ def evaluate(model, norm, spec, episodes: int, seed: int = EVAL_SEED) -> dict[st
     nan = float("nan")
     if episodes == 0:
         return {"success_rate": nan, "mean_length": nan, "truth_stage": nan, "grasp_rate": nan}
-    env = spec.make()
+    env = spec.make(truth=True)
     successes, lengths, stages, grasps = [], [], [], []
     for i in range(episodes):
         obs, info = env.reset(seed=seed + i)

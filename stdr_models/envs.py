@@ -59,21 +59,24 @@ class EnvSpec:
         if self.env not in PLATFORMS:
             raise ValueError(f"unknown env platform {self.env!r}; available: {', '.join(PLATFORMS)}")
 
-    def make(self, terminate_on_success: bool = True, render_size: int | None = None):
+    def make(self, terminate_on_success: bool = True, render_size: int | None = None, truth: bool = False):
         """The bare task env (state observations, `info["is_success"]`, truncation at the horizon).
-        `render_size`: ManiSkill renders its sensor camera at that size (MetaWorld renders on demand)."""
+        `render_size`: ManiSkill renders its sensor camera at that size (MetaWorld renders on demand).
+        `truth`: also report the privileged truth stage / grasp (evaluation; off in training envs,
+        where reading contacts every step would only cost time)."""
         if self.env == "maniskill":
             from stdr_data.sources.maniskill import ManiSkillTaskEnv
 
             return ManiSkillTaskEnv(self.task, horizon=self.horizon, terminate_on_success=terminate_on_success,
-                                    render_size=render_size)
+                                    render_size=render_size, truth=truth)
         if self.env == "kitchen":
             from stdr_data.sources.kitchen import KitchenTaskEnv
 
             return KitchenTaskEnv(self.task.split(","), horizon=self.horizon, terminate_on_success=terminate_on_success)
         from stdr_data.sources.metaworld import MetaWorldTaskEnv
 
-        return MetaWorldTaskEnv(self.task, horizon=self.horizon, terminate_on_success=terminate_on_success)
+        return MetaWorldTaskEnv(self.task, horizon=self.horizon, terminate_on_success=terminate_on_success,
+                                truth=truth)
 
 
 def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1) -> STDRReward:

@@ -303,14 +303,14 @@ class ManiSkillSource:
 class ManiSkillTaskEnv(gym.Env):
     """A ManiSkill task as a Gymnasium env for RL, like `MetaWorldTaskEnv`: numpy state observations
     (`obs["state"]`), ManiSkill's normalized dense reward in [0, 1] (`reward_scale` 1), `info["is_success"]`,
-    the truth stage and grasp (evaluation only), a horizon, and episodes that end at the first
+    the truth stage and grasp (with `truth`; evaluation only), a horizon, and episodes that end at the first
     success. `reset(seed=s)` starts a reproducible stream of initial configurations. Given
     `render_size`, the sensor camera is rendered every step and `render_camera` returns its frame."""
 
     reward_scale = 1.0
 
     def __init__(self, task: str, horizon: int | None = None, terminate_on_success: bool = True,
-                 render_size: int | None = None, backend: str = "auto") -> None:
+                 render_size: int | None = None, backend: str = "auto", truth: bool = False) -> None:
         self.task = check_task(task)
         self.render_size = render_size
         self._env = make_env(task, obs_mode="rgb+state" if render_size else "state", size=render_size or 128,
@@ -326,7 +326,7 @@ class ManiSkillTaskEnv(gym.Env):
         act = self._env.action_space
         self.action_space = gym.spaces.Box(act.low.reshape(-1), act.high.reshape(-1), dtype=np.float32)
         self.stage_spec: StageSpec = stage_spec(task)
-        self._probes = ManiSkillProbeReader(self.env, task)
+        self._probes = ManiSkillProbeReader(self.env, task) if truth else None  # is_grasping: contact queries
         self._tracker = StageTracker(self.stage_spec)
         self._rng = np.random.default_rng(0)
         self._frame: np.ndarray | None = None
@@ -350,9 +350,11 @@ class ManiSkillTaskEnv(gym.Env):
             self._rng = np.random.default_rng(seed)
         self._t = 0
         obs, _ = self._env.reset(seed=int(self._rng.integers(2**31)))
-        probe = self._probes.read(after_reset=True)
-        stage = self._tracker.reset(probe)
-        return self._observe(obs), {"is_success": False, "truth_stage": stage, "truth_grasp": probe.grasp}
+        info = {"is_success": False}
+        if self._probes is not None:
+            probe = self._probes.read(after_reset=True)
+            info |= {"truth_stage": self._tracker.reset(probe), "truth_grasp": probe.grasp}
+        return self._observe(obs), info
 
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float32).reshape(1, -1), self.action_space.low,
@@ -360,8 +362,10 @@ class ManiSkillTaskEnv(gym.Env):
         obs, reward, _, _, info = self._env.step(action)
         self._t += 1
         success = bool(info["success"][0])
-        probe = self._probes.read()
-        out = {"is_success": success, "truth_stage": self._tracker.update(probe), "truth_grasp": probe.grasp}
+        out = {"is_success": success}
+        if self._probes is not None:
+            probe = self._probes.read()
+            out |= {"truth_stage": self._tracker.update(probe), "truth_grasp": probe.grasp}
         terminated = self.terminate_on_success and success
         return self._observe(obs), float(reward[0]), terminated, self._t >= self.horizon, out
 

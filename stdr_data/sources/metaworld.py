@@ -103,12 +103,14 @@ class MetaWorldTaskEnv(gym.Wrapper):
     reset seed (the same draw as the converters' episodes), a horizon (truncation), and
     `info["is_success"]`; episodes end (terminated) at the first success unless asked otherwise.
     `reset(seed=s)` starts a reproducible stream of configurations; the unseeded resets that follow
-    (SB3's auto-resets) draw their seeds from it. `info["truth_stage"]` / `info["truth_grasp"]` are
-    the privileged ground truth the converters record: for evaluation only, never the reward."""
+    (SB3's auto-resets) draw their seeds from it. With `truth`, `info["truth_stage"]` /
+    `info["truth_grasp"]` are the privileged ground truth the converters record: for evaluation
+    only, never the reward (off by default: it reads contacts every step)."""
 
     reward_scale = 10.0  # MetaWorld v3's shaped reward is in [0, 10] (10 = success)
 
-    def __init__(self, task: str, horizon: int | None = None, terminate_on_success: bool = True) -> None:
+    def __init__(self, task: str, horizon: int | None = None, terminate_on_success: bool = True,
+                 truth: bool = False) -> None:
         self._gym_env = make_randomising_env(task)
         # the raw SawyerXYZEnv: gym.make's TimeLimit / AutoTerminateOnSuccess would count across our resets
         super().__init__(self._gym_env.unwrapped)
@@ -119,7 +121,7 @@ class MetaWorldTaskEnv(gym.Wrapper):
             raise ValueError(f"horizon must be in [1, {base.max_path_length}], got {self.horizon}")
         self.terminate_on_success = terminate_on_success
         self.stage_spec: StageSpec = stage_spec(task)
-        self._probes = MetaWorldProbeReader(base, task)
+        self._probes = MetaWorldProbeReader(base, task) if truth else None
         self._tracker = StageTracker(self.stage_spec)
         self._rng = np.random.default_rng(0)
         self._t = 0
@@ -129,9 +131,11 @@ class MetaWorldTaskEnv(gym.Wrapper):
             self._rng = np.random.default_rng(seed)
         self._t = 0
         obs = seeded_reset(self.env, int(self._rng.integers(2**31)))
-        probe = self._probes.read()
-        stage = self._tracker.reset(probe)
-        return obs.astype(np.float32), {"is_success": False, "truth_stage": stage, "truth_grasp": probe.grasp}
+        info = {"is_success": False}
+        if self._probes is not None:
+            probe = self._probes.read()
+            info |= {"truth_stage": self._tracker.reset(probe), "truth_grasp": probe.grasp}
+        return obs.astype(np.float32), info
 
     def step(self, action):
         with warnings.catch_warnings():
@@ -139,8 +143,9 @@ class MetaWorldTaskEnv(gym.Wrapper):
             obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
         self._t += 1
         info["is_success"] = bool(info.get("success", False))
-        probe = self._probes.read()
-        info["truth_stage"], info["truth_grasp"] = self._tracker.update(probe), probe.grasp
+        if self._probes is not None:
+            probe = self._probes.read()
+            info["truth_stage"], info["truth_grasp"] = self._tracker.update(probe), probe.grasp
         terminated = bool(terminated) or (self.terminate_on_success and info["is_success"])
         truncated = bool(truncated) or self._t >= self.horizon
         return obs.astype(np.float32), float(reward), bool(terminated), truncated, info
