@@ -35,7 +35,8 @@ class Args:
 
 def bare_loop(args: Args) -> tuple[int, float]:
     """Scripted policy + render only, over the same episodes the conversion records."""
-    from stdr_data.sources.metaworld import MetaWorldConfig, MetaWorldSource, episode_seed
+    from stdr_data.sources.metaworld import MetaWorldConfig, MetaWorldSource
+    from stdr_data.sources.simulator import episode_seed
 
     t0 = time.perf_counter()  # like the conversion, this includes making the env and renderer
     with MetaWorldSource(MetaWorldConfig(args.task, cameras=(args.camera,), size=args.size)) as src:

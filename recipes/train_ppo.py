@@ -1,4 +1,4 @@
-"""PPO (Stable-Baselines3) on a MetaWorld or ManiSkill task with the reward under study.
+"""PPO (Stable-Baselines3) on a MetaWorld, ManiSkill or Franka Kitchen task with the reward under study.
 
     python -m recipes.train_ppo --task drawer-open-v3 --reward dense --seed 0
     python -m recipes.train_ppo --task drawer-open-v3 --reward stdr --reward-checkpoint checkpoints/drawer-open
@@ -51,7 +51,7 @@ CSV_FIELDS = ("steps", "wall_time_s", "env_steps_per_s", "eval_success_rate", "e
 
 @dataclass
 class Args:
-    env: str = "metaworld"  # platform: metaworld | maniskill
+    env: str = "metaworld"  # platform: metaworld | maniskill | kitchen (task: sub-tasks joined by commas)
     task: str = "drawer-open-v3"
     reward: str = "stdr"  # stdr | stdr-stage-only | stdr-progress-only | stdr-no-grasp | sparse | dense | vip | liv
     reward_checkpoint: Path | None = None  # STDR (or VIP/LIV, recipes.train_goal_reward) checkpoint folder

@@ -23,50 +23,46 @@ def _cameras(values: list[str]) -> tuple[str, ...]:
     return cams
 
 
+def _add_journal_args(p) -> None:
+    """--resume / --overwrite / --no-progress of the journaled converters."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--resume", action="store_true", help="continue an interrupted conversion")
+    group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_simulator_args(p, *, horizon: str, tail: int, negative_length: int) -> None:
+    """The options MetaWorld and ManiSkill conversions share (scripted experts + random rollouts)."""
+    p.add_argument("--episodes", type=int, default=30, help="successful expert episodes to keep")
+    p.add_argument("--negatives", type=int, default=5, help="random-policy rollouts (the VAE's negatives)")
+    p.add_argument("--out", type=Path, required=True, help="output dataset directory")
+    p.add_argument("--size", type=int, default=128, help="image height and width in pixels")
+    p.add_argument("--seed", type=int, default=0, help="base seed of every episode's initial configuration")
+    p.add_argument("--horizon", type=int, default=None, help=f"max frames per expert episode (default: {horizon})")
+    p.add_argument("--tail", type=int, default=tail, help="frames kept after the first success")
+    p.add_argument("--negative-length", type=int, default=negative_length, help="frames per random rollout")
+    p.add_argument("--max-retries", type=int, default=20, help="failed expert attempts allowed per episode")
+    p.add_argument("--vcodec", default=None, help="video codec (default: LeRobot's, libsvtav1)")
+    p.add_argument("--inline-writer", action="store_true",
+                   help="write episodes in this process instead of a background one (slower)")
+    _add_journal_args(p)
+
+
 def _add_convert(sub) -> None:
     convert = sub.add_parser("convert", help="convert a source into a LeRobot dataset")
     sources = convert.add_subparsers(dest="source", required=True)
     mw = sources.add_parser("metaworld", help="MetaWorld v3 scripted experts + random rollouts",
                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     mw.add_argument("--task", required=True, help="a MetaWorld v3 task, e.g. drawer-open-v3")
-    mw.add_argument("--episodes", type=int, default=30, help="successful expert episodes to keep")
-    mw.add_argument("--negatives", type=int, default=5, help="random-policy rollouts (the VAE's negatives)")
-    mw.add_argument("--out", type=Path, required=True, help="output dataset directory")
     mw.add_argument("--camera", action="append", default=None,
                     help="camera name; repeat or comma-separate for several (default: corner)")
-    mw.add_argument("--size", type=int, default=128, help="image height and width in pixels")
-    mw.add_argument("--seed", type=int, default=0, help="base seed of every episode's initial configuration")
-    mw.add_argument("--horizon", type=int, default=None, help="max frames per expert episode (default: env's 500)")
-    mw.add_argument("--tail", type=int, default=10, help="frames kept after the first success")
-    mw.add_argument("--negative-length", type=int, default=100, help="frames per random rollout")
-    mw.add_argument("--max-retries", type=int, default=20, help="failed expert attempts allowed per episode")
-    mw.add_argument("--vcodec", default=None, help="video codec (default: LeRobot's, libsvtav1)")
-    mw.add_argument("--inline-writer", action="store_true",
-                    help="write episodes in this process instead of a background one (slower)")
-    group = mw.add_mutually_exclusive_group()
-    group.add_argument("--resume", action="store_true", help="continue an interrupted conversion")
-    group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
-    mw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_simulator_args(mw, horizon="env's 500", tail=10, negative_length=100)
 
     ms = sources.add_parser("maniskill", help="ManiSkill 3 scripted experts + random rollouts (the maniskill extra)",
                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ms.add_argument("--task", required=True, help="PullCube-v1, PushCube-v1 or PickCube-v1")
-    ms.add_argument("--episodes", type=int, default=30, help="successful expert episodes to keep")
-    ms.add_argument("--negatives", type=int, default=5, help="random-policy rollouts (the VAE's negatives)")
-    ms.add_argument("--out", type=Path, required=True, help="output dataset directory")
-    ms.add_argument("--size", type=int, default=128, help="sensor camera height and width in pixels")
-    ms.add_argument("--seed", type=int, default=0, help="base seed of every episode's initial configuration")
-    ms.add_argument("--horizon", type=int, default=None, help="max frames per expert episode (default: task's 50)")
-    ms.add_argument("--tail", type=int, default=5, help="frames kept after the first success")
-    ms.add_argument("--negative-length", type=int, default=50, help="frames per random rollout")
-    ms.add_argument("--max-retries", type=int, default=20, help="failed expert attempts allowed per episode")
     ms.add_argument("--backend", default="auto", help="simulation backend: auto (gpu with CUDA), cpu or gpu")
-    ms.add_argument("--vcodec", default=None, help="video codec (default: LeRobot's, libsvtav1)")
-    ms.add_argument("--inline-writer", action="store_true", help="write episodes in this process")
-    group = ms.add_mutually_exclusive_group()
-    group.add_argument("--resume", action="store_true", help="continue an interrupted conversion")
-    group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
-    ms.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_simulator_args(ms, horizon="task's 50", tail=5, negative_length=50)
 
     kt = sources.add_parser("kitchen", help="Franka Kitchen demos from a Minari dataset (the kitchen extra)",
                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -77,10 +73,7 @@ def _add_convert(sub) -> None:
     kt.add_argument("--size", type=int, default=128, help="image height and width in pixels")
     kt.add_argument("--max-episodes", type=int, default=None, help="convert only the first N episodes")
     kt.add_argument("--vcodec", default=None)
-    group = kt.add_mutually_exclusive_group()
-    group.add_argument("--resume", action="store_true", help="continue an interrupted conversion")
-    group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
-    kt.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_journal_args(kt)
 
     vid = sources.add_parser("video", help="a folder of video clips, one episode each",
                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -247,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     from stdr_data.annotate.backends import BackendUnavailable
     from stdr_data.annotate.vlm import AnnotationFailed
     from stdr_data.sources.maniskill import VulkanUnavailable
-    from stdr_data.sources.metaworld import ExpertFailed
+    from stdr_data.sources.simulator import ExpertFailed
 
     try:
         if args.command == "convert" and args.source == "metaworld":

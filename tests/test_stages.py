@@ -13,7 +13,8 @@ from stdr_data.segments import (
     segments_to_labels,
     temporal_proportions,
 )
-from stdr_data.sources.metaworld import MetaWorldConfig, MetaWorldSource, check_task, episode_seed
+from stdr_data.sources.metaworld import MetaWorldConfig, MetaWorldSource, check_task
+from stdr_data.sources.simulator import episode_seed
 from stdr_data.stages import StageSpec, StageTracker
 from stdr_data.stages.metaworld import BENCHMARK_TASKS, stage_spec
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from stdr_data.render import CameraRenderer, check_size
 from stdr_data.sources.episode import Episode
+from stdr_data.sources.simulator import SeedStream, SimulatorSource
 from stdr_data.stages import StageSpec, StageTracker
 from stdr_data.stages.kitchen import check_tasks, completed, stage_spec
 
@@ -99,7 +100,7 @@ class KitchenMinariConfig:
             check_tasks(self.tasks)
 
 
-class KitchenMinariSource:
+class KitchenMinariSource(SimulatorSource):
     """Replays a Minari kitchen dataset's episodes in the simulator, one `expert_episode(slot)` each."""
 
     def __init__(self, config: KitchenMinariConfig) -> None:
@@ -179,12 +180,6 @@ class KitchenMinariSource:
         self.renderer.close()
         self.gym_env.close()
 
-    def __enter__(self) -> KitchenMinariSource:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
 
 # The site each sub-task's object is handled at (the end effector's target for the reach term).
 TASK_SITES = {"microwave": "microhandle_site", "kettle": "kettle_site", "light switch": "light_site",
@@ -240,7 +235,7 @@ class KitchenTaskEnv(gym.Env):
         self._ee = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "end_effector")
         self._sites = {t: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, TASK_SITES[t]) for t in self.tasks}
         self._renderer: CameraRenderer | None = None
-        self._rng = np.random.default_rng(0)
+        self._seeds = SeedStream()
         self._t = 0
 
     def dense_reward(self) -> float:
@@ -259,10 +254,8 @@ class KitchenTaskEnv(gym.Env):
         return self._renderer.render(self.env.data)[CAMERA]
 
     def reset(self, *, seed: int | None = None, options=None):
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
         self._t = 0
-        obs, _ = self._env.reset(seed=int(self._rng.integers(2**31)))
+        obs, _ = self._env.reset(seed=self._seeds.next(seed))
         stage = self._tracker.reset(self.env.data.qpos.copy())
         return obs["observation"].astype(np.float32), {"is_success": False, "truth_stage": stage, "truth_grasp": False}
 

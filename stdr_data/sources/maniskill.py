@@ -27,7 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 from stdr_data.sources.episode import Episode
-from stdr_data.sources.metaworld import ExpertFailed, episode_seed
+from stdr_data.sources.simulator import SeedStream, SimulatorSource
 from stdr_data.stages import StageSpec, StageTracker
 from stdr_data.stages.maniskill import ManiSkillProbe, ManiSkillProbeReader, check_task, stage_spec
 
@@ -64,32 +64,37 @@ def _mesa_version() -> int | None:
         return None
 
 
-def vulkan_status() -> tuple[bool, str]:
-    """(usable, reason): whether SAPIEN can render here, and which driver (or what is missing)."""
+def _vulkan_driver() -> tuple[bool, str, Path | None]:
+    """(usable, reason, the lavapipe manifest to point Vulkan at when that is the driver to use)."""
     if os.environ.get("VK_ICD_FILENAMES") and all(Path(p).exists() for p in os.environ["VK_ICD_FILENAMES"].split(":")):
-        return True, f"VK_ICD_FILENAMES={os.environ['VK_ICD_FILENAMES']}"
+        return True, f"VK_ICD_FILENAMES={os.environ['VK_ICD_FILENAMES']}", None
     icds = [p for d in ICD_DIRS if d.is_dir() for p in sorted(d.glob("*.json"))]
     gpu = [p for p in icds if "nvidia" in p.name]
     if gpu:
-        return True, f"GPU driver {gpu[0]}"
+        return True, f"GPU driver {gpu[0]}", None
     lvp = [p for p in icds if p.name.startswith("lvp")]
     if not lvp:
-        return False, f"no Vulkan driver (lavapipe, Mesa >= {MIN_MESA}) is installed; {INSTALL_HINT}"
+        return False, f"no Vulkan driver (lavapipe, Mesa >= {MIN_MESA}) is installed; {INSTALL_HINT}", None
     mesa = _mesa_version()
     if mesa is not None and mesa < MIN_MESA:
-        return False, (f"lavapipe is Mesa {mesa}, which SAPIEN rejects; it needs Mesa >= {MIN_MESA}; {INSTALL_HINT}")
-    return True, f"lavapipe {lvp[0]} (Mesa {mesa if mesa is not None else 'version unknown'})"
+        why = f"lavapipe is Mesa {mesa}, which SAPIEN rejects; it needs Mesa >= {MIN_MESA}; {INSTALL_HINT}"
+        return False, why, None
+    return True, f"lavapipe {lvp[0]} (Mesa {mesa if mesa is not None else 'version unknown'})", lvp[0]
+
+
+def vulkan_status() -> tuple[bool, str]:
+    """(usable, reason): whether SAPIEN can render here, and which driver (or what is missing)."""
+    return _vulkan_driver()[:2]
 
 
 def ensure_vulkan() -> str:
     """Point Vulkan at a driver SAPIEN accepts (lavapipe when there is no GPU); raise with the fix if none."""
-    ok, reason = vulkan_status()
+    ok, reason, lavapipe = _vulkan_driver()
     if not ok:
         raise VulkanUnavailable(reason)
-    if not os.environ.get("VK_ICD_FILENAMES") and "lavapipe" in reason:
-        lvp = next(p for d in ICD_DIRS if d.is_dir() for p in sorted(d.glob("lvp*.json")))
-        json.loads(lvp.read_text())  # a readable manifest, or fail here rather than inside SAPIEN
-        os.environ["VK_ICD_FILENAMES"] = str(lvp)
+    if lavapipe is not None:
+        json.loads(lavapipe.read_text())  # a readable manifest, or fail here rather than inside SAPIEN
+        os.environ["VK_ICD_FILENAMES"] = str(lavapipe)
     return reason
 
 
@@ -146,6 +151,12 @@ def make_env(task: str, *, obs_mode: str = "state", size: int = 128, backend: st
                         sim_backend=sim_backend(backend), render_mode=render_mode, **kwargs)
 
 
+def split_observation(obs) -> tuple[np.ndarray, np.ndarray]:
+    """(sensor frame HxWx3 uint8, state vector float32) of a single-env "rgb+state" observation."""
+    rgb = obs["sensor_data"][CAMERA]["rgb"][0].detach().cpu().numpy().astype(np.uint8)
+    return rgb, obs["state"][0].detach().cpu().numpy().astype(np.float32)
+
+
 class ScriptedExpert:
     """Waypoints on privileged state: move above the approach point, descend, then push / pull the
     cube towards the goal, or grasp it and carry it to the goal."""
@@ -197,7 +208,7 @@ class ScriptedExpert:
         return self._move(p, p.goal, closed, gain=8.0)
 
 
-class ManiSkillSource:
+class ManiSkillSource(SimulatorSource):
     """Records episodes of one ManiSkill task: frames of its sensor camera, the flattened state
     observation (`obs["state"]`), actions, the normalized dense reward, success and truth labels."""
 
@@ -221,10 +232,6 @@ class ManiSkillSource:
     @property
     def action_dim(self) -> int:
         return int(self.gym_env.action_space.shape[-1])
-
-    def _split(self, obs) -> tuple[np.ndarray, np.ndarray]:
-        rgb = obs["sensor_data"][CAMERA]["rgb"][0].detach().cpu().numpy().astype(np.uint8)
-        return rgb, obs["state"][0].detach().cpu().numpy().astype(np.float32)
 
     def rollout(self, kind: str, seed: int) -> Episode:
         """Experts stop `tail` frames after the first success or at the horizon; random rollouts run
@@ -250,7 +257,7 @@ class ManiSkillSource:
         stage = tracker.reset(probe)
         first_success: int | None = None
         for t in range(max_frames):
-            rgb, state = self._split(obs)
+            rgb, state = split_observation(obs)
             if kind == "expert":
                 action = self.expert.act(probe)
             elif kind == "random":
@@ -275,29 +282,8 @@ class ManiSkillSource:
                 break
         return ep
 
-    def expert_episode(self, base_seed: int, slot: int) -> Episode:
-        for retry in range(self.config.max_retries + 1):
-            ep = self.rollout("expert", episode_seed(base_seed, "expert", slot, retry))
-            if ep.succeeded:
-                ep.retries = retry
-                return ep
-        raise ExpertFailed(f"{self.config.task}: the scripted expert failed {self.config.max_retries + 1} "
-                           f"times in a row for episode slot {slot}")
-
-    def random_episode(self, base_seed: int, slot: int) -> Episode:
-        return self.rollout("random", episode_seed(base_seed, "random", slot))
-
-    def policy_episode(self, base_seed: int, slot: int) -> Episode:
-        return self.rollout("policy", episode_seed(base_seed, "policy", slot))
-
     def close(self) -> None:
         self.gym_env.close()
-
-    def __enter__(self) -> ManiSkillSource:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 class ManiSkillTaskEnv(gym.Env):
@@ -328,15 +314,15 @@ class ManiSkillTaskEnv(gym.Env):
         self.stage_spec: StageSpec = stage_spec(task)
         self._probes = ManiSkillProbeReader(self.env, task) if truth else None  # is_grasping: contact queries
         self._tracker = StageTracker(self.stage_spec)
-        self._rng = np.random.default_rng(0)
+        self._seeds = SeedStream()
         self._frame: np.ndarray | None = None
         self._t = 0
 
     def _observe(self, obs) -> np.ndarray:
-        if self.render_size:
-            self._frame = obs["sensor_data"][CAMERA]["rgb"][0].detach().cpu().numpy().astype(np.uint8)
-            obs = obs["state"]
-        return obs[0].detach().cpu().numpy().astype(np.float32)
+        if not self.render_size:  # obs_mode "state": the flat state tensor
+            return obs[0].detach().cpu().numpy().astype(np.float32)
+        self._frame, state = split_observation(obs)
+        return state
 
     def render_camera(self, camera: str, size: int) -> np.ndarray:
         if camera != CAMERA or size != self.render_size:
@@ -346,10 +332,8 @@ class ManiSkillTaskEnv(gym.Env):
         return self._frame
 
     def reset(self, *, seed: int | None = None, options=None):
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
         self._t = 0
-        obs, _ = self._env.reset(seed=int(self._rng.integers(2**31)))
+        obs, _ = self._env.reset(seed=self._seeds.next(seed))
         info = {"is_success": False}
         if self._probes is not None:
             probe = self._probes.read(after_reset=True)

@@ -19,14 +19,12 @@ import numpy as np
 
 from stdr_data.render import CameraRenderer, check_cameras, check_size
 from stdr_data.sources.episode import Episode
+from stdr_data.sources.simulator import SeedStream, SimulatorSource
 from stdr_data.stages import StageSpec, StageTracker
 from stdr_data.stages.metaworld import MetaWorldProbeReader, stage_spec
 
 PLATFORM = "metaworld"
 ROBOT_TYPE = "sawyer"
-_KIND_CODES = {"expert": 0, "random": 1, "policy": 2}
-
-
 def v3_tasks() -> list[str]:
     import metaworld
 
@@ -40,12 +38,6 @@ def check_task(task: str) -> str:
         hint = f" Did you mean {', '.join(close)}?" if close else ""
         raise ValueError(f"unknown MetaWorld task {task!r}.{hint} Valid tasks: {', '.join(tasks)}")
     return task
-
-
-def episode_seed(base_seed: int, kind: str, slot: int, retry: int = 0) -> int:
-    """A seed for one episode attempt, independent of every other attempt's."""
-    seq = np.random.SeedSequence([base_seed, _KIND_CODES[kind], slot, retry])
-    return int(seq.generate_state(1, dtype=np.uint32)[0])
 
 
 @dataclass(frozen=True)
@@ -123,14 +115,12 @@ class MetaWorldTaskEnv(gym.Wrapper):
         self.stage_spec: StageSpec = stage_spec(task)
         self._probes = MetaWorldProbeReader(base, task) if truth else None
         self._tracker = StageTracker(self.stage_spec)
-        self._rng = np.random.default_rng(0)
+        self._seeds = SeedStream()
         self._t = 0
 
     def reset(self, *, seed: int | None = None, options=None):
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
         self._t = 0
-        obs = seeded_reset(self.env, int(self._rng.integers(2**31)))
+        obs = seeded_reset(self.env, self._seeds.next(seed))
         info = {"is_success": False}
         if self._probes is not None:
             probe = self._probes.read()
@@ -154,11 +144,7 @@ class MetaWorldTaskEnv(gym.Wrapper):
         self._gym_env.close()
 
 
-class ExpertFailed(RuntimeError):
-    pass
-
-
-class MetaWorldSource:
+class MetaWorldSource(SimulatorSource):
     """One MetaWorld task: a single env + renderer, reused for every episode. Close it when done."""
 
     def __init__(self, config: MetaWorldConfig, policy: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
@@ -247,28 +233,6 @@ class MetaWorldSource:
                     break
         return ep
 
-    def expert_episode(self, base_seed: int, slot: int) -> Episode:
-        """A successful expert episode for `slot`; failed attempts are retried with the next seed."""
-        for retry in range(self.config.max_retries + 1):
-            ep = self.rollout("expert", episode_seed(base_seed, "expert", slot, retry))
-            if ep.succeeded:
-                ep.retries = retry
-                return ep
-        raise ExpertFailed(f"{self.config.task}: the scripted expert failed {self.config.max_retries + 1} "
-                           f"times in a row for episode slot {slot}")
-
-    def random_episode(self, base_seed: int, slot: int) -> Episode:
-        return self.rollout("random", episode_seed(base_seed, "random", slot))
-
-    def policy_episode(self, base_seed: int, slot: int) -> Episode:
-        return self.rollout("policy", episode_seed(base_seed, "policy", slot))
-
     def close(self) -> None:
         self.renderer.close()
         self._gym_env.close()
-
-    def __enter__(self) -> MetaWorldSource:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()

@@ -1,0 +1,67 @@
+"""What every simulator source shares: per-episode seeds, the expert retry loop, the context manager.
+
+A source implements `rollout(kind, seed) -> Episode` (kinds: expert, random, policy) and `close()`,
+and has a `config` with `task` and `max_retries`; the converter (stdr_data.convert) calls
+`expert_episode` / `random_episode` / `policy_episode` with (base seed, slot).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stdr_data.sources.episode import Episode
+
+_KIND_CODES = {"expert": 0, "random": 1, "policy": 2}
+
+
+def episode_seed(base_seed: int, kind: str, slot: int, retry: int = 0) -> int:
+    """A seed for one episode attempt, independent of every other attempt's."""
+    seq = np.random.SeedSequence([base_seed, _KIND_CODES[kind], slot, retry])
+    return int(seq.generate_state(1, dtype=np.uint32)[0])
+
+
+class ExpertFailed(RuntimeError):
+    pass
+
+
+class SimulatorSource:
+    def rollout(self, kind: str, seed: int) -> Episode:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def expert_episode(self, base_seed: int, slot: int) -> Episode:
+        """A successful expert episode for `slot`; failed attempts are retried with the next seed."""
+        for retry in range(self.config.max_retries + 1):
+            ep = self.rollout("expert", episode_seed(base_seed, "expert", slot, retry))
+            if ep.succeeded:
+                ep.retries = retry
+                return ep
+        raise ExpertFailed(f"{self.config.task}: the scripted expert failed {self.config.max_retries + 1} "
+                           f"times in a row for episode slot {slot}")
+
+    def random_episode(self, base_seed: int, slot: int) -> Episode:
+        return self.rollout("random", episode_seed(base_seed, "random", slot))
+
+    def policy_episode(self, base_seed: int, slot: int) -> Episode:
+        return self.rollout("policy", episode_seed(base_seed, "policy", slot))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class SeedStream:
+    """The RL task envs' reset seeds: `reset(seed=s)` restarts a reproducible stream, and the unseeded
+    resets that follow (SB3's auto-resets) draw their episode seeds from it."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def next(self, seed: int | None = None) -> int:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        return int(self._rng.integers(2**31))
