@@ -3,6 +3,7 @@
     stdr-data convert metaworld --task drawer-open-v3 --episodes 30 --negatives 5 --out DIR
     stdr-data convert maniskill --task PushCube-v1 --episodes 30 --negatives 5 --out DIR
     stdr-data convert kitchen --minari D4RL/kitchen/complete-v2 --out DIR
+    stdr-data convert kitchen --tasks microwave --episodes 30 --negatives 5 --out DIR   # scripted experts
     stdr-data info DIR
     stdr-data annotate DIR --annotator {vlm,oracle,changepoint,sarm} [--vlm-url URL --model NAME]
     stdr-data annotate-eval DIR [DIR ...] [--annotation NAME] [--out report.json]
@@ -64,16 +65,16 @@ def _add_convert(sub) -> None:
     ms.add_argument("--backend", default="auto", help="simulation backend: auto (gpu with CUDA), cpu or gpu")
     _add_simulator_args(ms, horizon="task's 50", tail=5, negative_length=50)
 
-    kt = sources.add_parser("kitchen", help="Franka Kitchen demos from a Minari dataset (the kitchen extra)",
+    kt = sources.add_parser("kitchen", help="Franka Kitchen: Minari/D4RL demos replayed (--minari), or scripted "
+                            "experts + random rollouts (the kitchen extra)",
                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    kt.add_argument("--minari", required=True, help="Minari dataset id in the local store (e.g. "
-                    "D4RL/kitchen/complete-v2) or a dataset folder")
-    kt.add_argument("--out", type=Path, required=True, help="output dataset directory")
-    kt.add_argument("--tasks", nargs="+", default=None, help="sub-tasks in order (default: the dataset's)")
-    kt.add_argument("--size", type=int, default=128, help="image height and width in pixels")
-    kt.add_argument("--max-episodes", type=int, default=None, help="convert only the first N episodes")
-    kt.add_argument("--vcodec", default=None)
-    _add_journal_args(kt)
+    kt.add_argument("--minari", default=None, help="Minari dataset id in the local store (e.g. "
+                    "D4RL/kitchen/complete-v2) or a dataset folder; without it, scripted experts record --tasks")
+    kt.add_argument("--tasks", nargs="+", default=None,
+                    help="sub-tasks in order (Minari default: the dataset's; scripted: microwave, 'light switch', "
+                         "'slide cabinet')")
+    kt.add_argument("--max-episodes", type=int, default=None, help="Minari: convert only the first N episodes")
+    _add_simulator_args(kt, horizon="280", tail=5, negative_length=60)
 
     vid = sources.add_parser("video", help="a folder of video clips, one episode each",
                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -129,12 +130,19 @@ def _run_convert_maniskill(args) -> int:
 def _run_convert_kitchen(args) -> int:
     from stdr_data.convert import convert_kitchen
     from stdr_data.info import dataset_summary, format_summary
-    from stdr_data.sources.kitchen import KitchenMinariConfig
+    from stdr_data.sources.kitchen import KitchenMinariConfig, KitchenScriptedConfig
 
-    config = KitchenMinariConfig(dataset=args.minari, tasks=tuple(args.tasks) if args.tasks else None, size=args.size,
-                                 max_episodes=args.max_episodes)
-    out = convert_kitchen(config, args.out, resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
-                          progress=not args.no_progress)
+    tasks = tuple(t for v in args.tasks for t in v.split(",")) if args.tasks else None
+    if args.minari is not None:
+        config = KitchenMinariConfig(dataset=args.minari, tasks=tasks, size=args.size, max_episodes=args.max_episodes)
+    else:
+        if not tasks:
+            raise ValueError("scripted kitchen experts need --tasks (or replay a Minari dataset with --minari)")
+        config = KitchenScriptedConfig(tasks=tasks, size=args.size, horizon=args.horizon or 280, tail=args.tail,
+                                       negative_length=args.negative_length, max_retries=args.max_retries)
+    out = convert_kitchen(config, args.out, episodes=args.episodes, negatives=args.negatives, seed=args.seed,
+                          resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
+                          progress=not args.no_progress, background_writer=not args.inline_writer)
     print(format_summary(dataset_summary(out)))
     return 0
 

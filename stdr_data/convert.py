@@ -96,20 +96,30 @@ def convert_maniskill(config, out: Path, *, episodes: int = 30, negatives: int =
                     background_writer=background_writer, policy_episodes=policy_episodes, policy_name=policy_name)
 
 
-def convert_kitchen(config, out: Path, *, resume: bool = False, overwrite: bool = False,
-                    vcodec: str | None = None, progress: bool = True, background_writer: bool = True) -> Path:
-    """Replay a Minari Franka Kitchen dataset (`stdr_data.sources.kitchen.KitchenMinariConfig`) into a
-    LeRobot dataset: every episode rendered, truth stages from the completed sub-tasks."""
+def convert_kitchen(config, out: Path, *, episodes: int = 30, negatives: int = 5, seed: int = 0,
+                    resume: bool = False, overwrite: bool = False, vcodec: str | None = None, progress: bool = True,
+                    background_writer: bool = True, policy=None, policy_episodes: int = 0,
+                    policy_name: str | None = None) -> Path:
+    """Franka Kitchen into a LeRobot dataset, truth stages from the completed sub-tasks. With a
+    `KitchenMinariConfig`, every episode of the Minari dataset is replayed and rendered (the counts
+    and seed do not apply); with a `KitchenScriptedConfig`, scripted experts and random rollouts are
+    recorded like MetaWorld's."""
     from stdr_data.sources import kitchen
 
-    source = kitchen.KitchenMinariSource(config)
-    settings = {"platform": kitchen.PLATFORM, "dataset": str(config.dataset), "tasks": list(source.tasks),
-                "size": config.size, "max_episodes": config.max_episodes, "cameras": list(config.cameras),
-                "dataset_episodes": source.num_episodes}
-    return _convert(lambda: source, settings, kitchen.PLATFORM, kitchen.ROBOT_TYPE, config, out,
-                    episodes=source.num_episodes, negatives=0, seed=0, resume=resume, overwrite=overwrite,
-                    vcodec=vcodec, progress=progress, background_writer=background_writer, policy_episodes=0,
-                    policy_name=None)
+    if isinstance(config, kitchen.KitchenMinariConfig):
+        source = kitchen.KitchenMinariSource(config)
+        settings = {"platform": kitchen.PLATFORM, "dataset": str(config.dataset), "tasks": list(source.tasks),
+                    "size": config.size, "max_episodes": config.max_episodes, "cameras": list(config.cameras),
+                    "dataset_episodes": source.num_episodes}
+        return _convert(lambda: source, settings, kitchen.PLATFORM, kitchen.ROBOT_TYPE, config, out,
+                        episodes=source.num_episodes, negatives=0, seed=0, resume=resume, overwrite=overwrite,
+                        vcodec=vcodec, progress=progress, background_writer=background_writer, policy_episodes=0,
+                        policy_name=None)
+    settings = {"platform": kitchen.PLATFORM, **asdict(config), "cameras": list(config.cameras), "scripted": True}
+    return _convert(lambda: kitchen.KitchenScriptedSource(config, policy=policy), settings, kitchen.PLATFORM,
+                    kitchen.ROBOT_TYPE, config, out, episodes=episodes, negatives=negatives, seed=seed,
+                    resume=resume, overwrite=overwrite, vcodec=vcodec, progress=progress,
+                    background_writer=background_writer, policy_episodes=policy_episodes, policy_name=policy_name)
 
 
 def _convert(make_source, settings: dict, platform: str, robot_type: str, config, out: Path, *, episodes: int,

@@ -1,5 +1,6 @@
-"""Franka Kitchen from Minari: a tiny dataset written by minari's own DataCollector on the real
-FrankaKitchen-v1, converted by replaying its states into a LeRobot dataset with truth stages."""
+"""Franka Kitchen: a tiny Minari dataset written by minari's own DataCollector on the real
+FrankaKitchen-v1, converted by replaying its states into a LeRobot dataset with truth stages; the
+scripted experts on the real simulator; the dense reward."""
 
 from __future__ import annotations
 
@@ -57,15 +58,17 @@ def test_minari_round_trip_with_truth_stages(minari_store, tmp_path, monkeypatch
     out = tmp_path / "kitchen"
     assert main(["convert", "kitchen", "--minari", DATASET_ID, "--out", str(out), "--size", "64", "--no-progress"]) == 0
     s = dataset_summary(out)
-    assert s["platform"] == "kitchen" and s["stage_names"] == ["microwave", "kettle"]
+    assert s["platform"] == "kitchen"
+    assert s["stage_names"] == ["reach microwave", "microwave", "reach kettle", "kettle"]
     assert s["episodes_by_kind"] == {"failure": 1, "expert": 1}, "episodes that do not finish are failures"
     assert s["cameras"] == {"overview": [64, 64]} and s["fps"] == 12
     ds = LeRobotDataset("local/kitchen", root=out)
     stages = np.asarray(ds.hf_dataset["truth.stage_index"]).reshape(-1)
     success = np.asarray(ds.hf_dataset["next.success"]).reshape(-1)
     episodes = np.asarray(ds.hf_dataset["episode_index"]).reshape(-1)
-    # episode 0: the microwave is at its goal from the 6th observation on (set before the 5th step)
-    assert stages[episodes == 0].tolist() == [0] * 5 + [1] * 7 and not success[episodes == 0].any()
+    # episode 0: the microwave is at its goal from the 6th observation on (set before the 5th step):
+    # moved and done at once, so the kettle's reach begins there
+    assert stages[episodes == 0].tolist() == [0] * 5 + [2] * 7 and not success[episodes == 0].any()
     # episode 1: both done by the 5th step, which ends the episode: its last frame is the success
     assert stages[episodes == 1].tolist() == [0] * 5 and success[episodes == 1].tolist() == [False] * 4 + [True]
     frame = ds[0]
@@ -97,7 +100,14 @@ def test_stage_rules_follow_frankakitchen_completion():
     assert completed(qpos, tasks) == 0, "sub-tasks count in order"
     qpos[OBS_ELEMENT_INDICES["microwave"]] = OBS_ELEMENT_GOALS["microwave"] + 0.2  # within BONUS_THRESH (0.3)
     assert completed(qpos, tasks) == 2
-    assert stage_spec(tasks).num_stages == 3
+    spec = stage_spec(tasks)
+    assert spec.names == ("reach microwave", "microwave", "reach kettle", "kettle", "reach light switch",
+                          "light switch")
+    start = np.zeros(30)
+    moved = start.copy()
+    moved[OBS_ELEMENT_INDICES["microwave"]] = -0.05  # the door opened a little: reach is over, not the task
+    assert [e(moved, start) for e in spec.entries[:2]] == [True, False]
+    assert not spec.entries[0](start, start)
 
 
 def test_dense_reward_rises_on_a_scripted_approach():
@@ -106,27 +116,59 @@ def test_dense_reward_rises_on_a_scripted_approach():
     import mujoco
     from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
 
+    from stdr_data.sources.kitchen import KitchenController
     from stdr_models.envs import EnvSpec
 
-    env = EnvSpec("kitchen", "microwave,kettle", horizon=60).make()
+    env = EnvSpec("kitchen", "microwave,kettle", horizon=80).make()
     obs, info = env.reset(seed=0)
     assert obs.shape == (59,) and info["truth_stage"] == 0
     m, d = env.env.model, env.env.data
-    ee = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "end_effector")
+    control = KitchenController(env.env)
     handle = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "microhandle_site")].copy()
     target = handle + np.array([0.0, -0.12, 0.0])  # in front of the handle
     rewards = [env.dense_reward()]
-    for _ in range(30):
-        jac = np.zeros((3, m.nv))
-        mujoco.mj_jacSite(m, d, jac, None, ee)
-        v = np.clip(4.0 * (target - d.site_xpos[ee]), -0.5, 0.5)
-        qd = jac[:, :7].T @ np.linalg.solve(jac[:, :7] @ jac[:, :7].T + 1e-3 * np.eye(3), v)
-        _, r, terminated, truncated, info = env.step(np.concatenate([np.clip(qd, -1, 1), [1.0, 1.0]]))
+    for _ in range(60):
+        _, r, terminated, truncated, info = env.step(control.action(target, 1.0))
         rewards.append(r)
-    assert np.linalg.norm(d.site_xpos[ee] - target) < 0.05
+    assert np.linalg.norm(control.position - target) < 0.01, "gravity feed-forward: no sag"
     assert rewards[-1] > rewards[0] + 0.05 and min(rewards) >= 0.0 and max(rewards) < 0.5
     d.qpos[OBS_ELEMENT_INDICES["microwave"]] = OBS_ELEMENT_GOALS["microwave"]
     _, r, _, _, info = env.step(np.zeros(9))
-    assert info["truth_stage"] == 1 and r >= 0.5 and not info["is_success"]
+    assert info["truth_stage"] == 2 and r >= 0.5 and not info["is_success"]
     assert env.render_camera("overview", 32).shape == (32, 32, 3)
     env.close()
+
+
+def test_scripted_experts_convert_with_complete_truth_stages(tmp_path):
+    """The scripted light-switch then slide-cabinet expert succeeds; its truth stages run through all
+    four stages in order; random rollouts are stored as negatives; `info` reports the experts."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from stdr_data.cli import main
+    from stdr_data.info import dataset_summary
+
+    out = tmp_path / "kitchen-scripted"
+    assert main(["convert", "kitchen", "--tasks", "light switch,slide cabinet", "--episodes", "1", "--negatives", "1",
+                 "--negative-length", "8", "--size", "32", "--out", str(out), "--no-progress"]) == 0
+    s = dataset_summary(out)
+    assert s["stage_names"] == ["reach light switch", "light switch", "reach slide cabinet", "slide cabinet"]
+    assert s["episodes_by_kind"] == {"expert": 1, "random": 1} and s["expert_success_rate"] == 1.0
+    ds = LeRobotDataset("local/kitchen", root=out)
+    episodes = np.asarray(ds.hf_dataset["episode_index"]).reshape(-1)
+    stages = np.asarray(ds.hf_dataset["truth.stage_index"]).reshape(-1)[episodes == 0]
+    success = np.asarray(ds.hf_dataset["next.success"]).reshape(-1)[episodes == 0]
+    assert np.all(np.diff(stages) >= 0) and sorted(set(stages.tolist())) == [0, 1, 2, 3]
+    assert success[-1] and not success[: np.argmax(stages == 3)].any()
+    assert (episodes == 1).sum() == 8
+
+
+def test_scripted_microwave_expert_and_unsupported_tasks():
+    from stdr_data.sources.kitchen import KitchenScriptedConfig, KitchenScriptedSource
+
+    with KitchenScriptedSource(KitchenScriptedConfig(tasks=("microwave",), size=16)) as source:
+        ep = source.expert_episode(0, 0)
+        assert ep.succeeded and ep.truth_stage[0] == 0 and ep.truth_stage[-1] == 1 and len(ep) < 150
+        other = source.expert_episode(0, 1)
+        assert not np.allclose(other.state[0], ep.state[0]), "episodes start from different arm poses"
+    with pytest.raises(ValueError, match="no scripted kitchen expert for \\['kettle'\\]"):
+        KitchenScriptedSource(KitchenScriptedConfig(tasks=("kettle",)))

@@ -1,4 +1,5 @@
-"""Franka Kitchen (gymnasium-robotics FrankaKitchen-v1) demos from Minari datasets -> LeRobot datasets.
+"""Franka Kitchen (gymnasium-robotics FrankaKitchen-v1) -> LeRobot datasets: demos replayed from
+Minari datasets, or scripted experts (microwave, light switch, slide cabinet, and sequences of them).
 
 The paper's kitchen demos are D4RL's (in Minari: D4RL/kitchen/complete-v2, partial-v2, mixed-v2).
 Minari stores observations, not frames: each recorded state is restored into the simulator and
@@ -11,9 +12,13 @@ its sub-tasks is an expert demo, one that does not is stored as a failure.
 
     stdr-data convert kitchen --minari D4RL/kitchen/complete-v2 --out data/kitchen-complete
     stdr-data convert kitchen --minari path/to/dataset --tasks microwave kettle --out data/kitchen-mk
+    stdr-data convert kitchen --tasks microwave --episodes 30 --negatives 5 --out data/kitchen-microwave
 
 Minari downloads datasets where the machine reaches its hub (`minari download D4RL/kitchen/complete-v2`);
-here only datasets already in the local Minari store (or a dataset folder) can be read.
+here only datasets already in the local Minari store (or a dataset folder) can be read. The scripted
+experts (`ScriptedKitchenExpert`) use privileged state: the handle sites and the microwave's hinge.
+FrankaKitchen-v1 resets to one fixed state, so each episode starts after a few un-recorded random
+arm steps drawn from its seed, and the expert's approach points are jittered by up to 1 cm.
 """
 
 from __future__ import annotations
@@ -185,6 +190,227 @@ class KitchenMinariSource(SimulatorSource):
 TASK_SITES = {"microwave": "microhandle_site", "kettle": "kettle_site", "light switch": "light_site",
               "slide cabinet": "slide_site", "hinge cabinet": "hinge_site2", "bottom burner": "knob2_site",
               "top burner": "knob4_site"}
+SCRIPTED_TASKS = ("microwave", "light switch", "slide cabinet")
+MICROWAVE_HINGE_XY = np.array([-1.128, 0.455])  # the door's hinge axis (vertical), from the kitchen model
+OPEN, CLOSE = 1.0, -1.0  # finger velocity actions
+
+
+def _element_indices() -> dict:
+    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_INDICES
+
+    return OBS_ELEMENT_INDICES
+
+
+class KitchenController:
+    """Cartesian position control of the end effector through FrankaKitchen's joint-velocity actions.
+
+    The env turns a velocity action into a position target `q + v dt` for stiff position servos, so
+    a plain differential-IK command sags under gravity (3-4 cm at the cabinets' height). The servos'
+    gravity load `qfrc_bias / kp` is added as a feed-forward velocity, which removes the sag."""
+
+    def __init__(self, env) -> None:
+        import mujoco
+
+        self.model, self.data = env.model, env.data
+        self.dt = float(env.robot_env.dt)
+        self.ee = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "end_effector")
+        self.kp = np.array([self.model.actuator_gainprm[i, 0] for i in range(7)])
+        self._jac = np.zeros((3, self.model.nv))
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.data.site_xpos[self.ee].copy()
+
+    def action(self, target: np.ndarray, grip: float, gain: float = 3.0, speed: float = 0.6) -> np.ndarray:
+        import mujoco
+
+        mujoco.mj_jacSite(self.model, self.data, self._jac, None, self.ee)
+        jac = self._jac[:, :7]
+        v = gain * (np.asarray(target) - self.data.site_xpos[self.ee])
+        norm = float(np.linalg.norm(v))
+        if norm > speed:
+            v *= speed / norm
+        qd = jac.T @ np.linalg.solve(jac @ jac.T + 1e-3 * np.eye(3), v)
+        qd += self.data.qfrc_bias[:7] / self.kp / self.dt
+        return np.concatenate([np.clip(qd / 2.0, -1.0, 1.0), [grip, grip]])  # actions are velocities / 2
+
+
+class ScriptedKitchenExpert:
+    """Waypoints on privileged state for the microwave (grasp the handle, pull it round the hinge),
+    the light switch (the lever between the open fingers, swept sideways) and the slide cabinet (push
+    the handle along its rail); sub-tasks in sequence, backing off 12 cm between them. `jitter`
+    shifts the approach points (m) so that demos differ."""
+
+    BACK_OFF = np.array([0.0, -0.12, 0.0])
+    FINISHED = 0.1  # distance to the sub-task's goal (FrankaKitchen counts it done below 0.3)
+
+    def __init__(self, tasks: tuple[str, ...], sites: dict[str, int], data, jitter: np.ndarray) -> None:
+        unsupported = [t for t in tasks if t not in SCRIPTED_TASKS]
+        if unsupported:
+            raise ValueError(f"no scripted kitchen expert for {unsupported}; scripted sub-tasks: "
+                             f"{', '.join(SCRIPTED_TASKS)} (other sub-tasks come from Minari datasets: --minari)")
+        self.tasks, self.sites, self.data, self.jitter = tasks, sites, data, jitter
+        self.task_index, self.plan, self.step, self.dwell = -1, [], 0, 0
+
+    def _site(self, task: str) -> np.ndarray:
+        return self.data.site_xpos[self.sites[task]].copy()
+
+    def _plan(self, task: str, ee: np.ndarray) -> list[tuple]:
+        """(target() -> xyz, grip, tolerance, dwell steps) waypoints; the last one is followed to the end."""
+        s, j = self._site(task), self.jitter
+        back = [(lambda p=ee + self.BACK_OFF: p, OPEN, 0.03, 2)] if self.task_index > 0 else []
+        if task == "microwave":
+            r0 = s[:2] - MICROWAVE_HINGE_XY
+            door = int(_element_indices()['microwave'][0])
+
+            def around_hinge(lead: float = 0.3) -> np.ndarray:
+                q = float(self.data.qpos[door]) - lead  # the door angle, opening towards negative
+                c, n = np.cos(q), np.sin(q)
+                return np.array([*(MICROWAVE_HINGE_XY + [c * r0[0] - n * r0[1], n * r0[0] + c * r0[1]]), s[2]])
+
+            return back + [(lambda: s + self.BACK_OFF + j, OPEN, 0.02, 0), (lambda: s, OPEN, 0.02, 0),
+                           (lambda: s, CLOSE, 0.02, 6), (around_hinge, CLOSE, 0.0, 0)]
+        if task == "light switch":
+            return back + [(lambda: s + self.BACK_OFF + j, OPEN, 0.02, 0), (lambda: s, OPEN, 0.02, 0),
+                           (lambda: s + [-0.30, 0.0, 0.0], OPEN, 0.0, 0)]
+        # slide cabinet: from the handle's left, along +x
+        return back + [(lambda: s + [-0.10, -0.12, 0.0] + j, OPEN, 0.02, 0), (lambda: s + [-0.06, 0.0, 0.0], OPEN, 0.02, 0),
+                       (lambda: s + [0.40, 0.0, 0.0], OPEN, 0.0, 0)]
+
+    def act(self, controller: KitchenController) -> np.ndarray:
+        from stdr_data.stages.kitchen import task_distance
+
+        k = self.task_index
+        # A sub-task is left only once well past FrankaKitchen's completion threshold, so that the
+        # object springing back when released (the microwave door does) does not undo it.
+        if k < 0 or (k < len(self.tasks) - 1 and task_distance(self.data.qpos, self.tasks[k]) < self.FINISHED):
+            self.task_index = k = k + 1
+            self.plan, self.step, self.dwell = self._plan(self.tasks[k], controller.position), 0, 0
+        target_fn, grip, tol, dwell = self.plan[self.step]
+        target = target_fn()
+        if self.step < len(self.plan) - 1 and np.linalg.norm(controller.position - target) < tol:
+            self.dwell += 1
+            if self.dwell > dwell:
+                self.step, self.dwell = self.step + 1, 0
+        return controller.action(target, grip)
+
+
+@dataclass(frozen=True)
+class KitchenScriptedConfig:
+    tasks: tuple[str, ...]
+    size: int = 128
+    horizon: int = 280  # FrankaKitchen-v1's episode limit
+    tail: int = 5  # frames recorded after the last sub-task is done
+    negative_length: int = 60
+    max_retries: int = 20
+    warmup: int = 4  # un-recorded random arm steps before each episode: demos start from different poses
+    jitter: float = 0.01  # approach points shifted up to this much (m) per episode
+
+    @property
+    def task(self) -> str:
+        return "kitchen-" + "-".join(t.replace(" ", "_") for t in self.tasks)
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return (CAMERA,)
+
+    def __post_init__(self) -> None:
+        check_size(self.size)
+        check_tasks(self.tasks)
+        for name in ("horizon", "negative_length"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("tail", "max_retries", "warmup"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+
+class KitchenScriptedSource(SimulatorSource):
+    """Scripted kitchen experts, random rollouts and policy rollouts on FrankaKitchen-v1, recorded
+    like the Minari replays: overview camera, the 59-d observation, the env's reward, success when
+    every sub-task is done, truth stages."""
+
+    def __init__(self, config: KitchenScriptedConfig, policy=None) -> None:
+        import gymnasium_robotics
+        import mujoco
+
+        gym.register_envs(gymnasium_robotics)
+        self.config, self.policy = config, policy
+        self.tasks = check_tasks(config.tasks)
+        self.spec: StageSpec = stage_spec(self.tasks)
+        self.gym_env = gym.make(ENV_ID, tasks_to_complete=list(self.tasks), terminate_on_tasks_completed=False,
+                                max_episode_steps=config.horizon + config.warmup, disable_env_checker=True)
+        self.env = self.gym_env.unwrapped
+        self.fps = int(round(1.0 / self.env.robot_env.dt))
+        self.controller = KitchenController(self.env)
+        self.sites = {t: mujoco.mj_name2id(self.env.model, mujoco.mjtObj.mjOBJ_SITE, TASK_SITES[t]) for t in self.tasks}
+        self.renderer = CameraRenderer(self.env.model, [CAMERA], config.size, config.size,
+                                       free_cameras={CAMERA: overview_camera()})
+        if policy is None:  # fail now, not at the first expert episode
+            ScriptedKitchenExpert(self.tasks, self.sites, self.env.data, np.zeros(3))
+
+    @property
+    def state_dim(self) -> int:
+        return 59
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.gym_env.action_space.shape[0])
+
+    def rollout(self, kind: str, seed: int) -> Episode:
+        cfg = self.config
+        rng = np.random.default_rng(seed)
+        obs, _ = self.gym_env.reset(seed=seed)
+        for _ in range(cfg.warmup):
+            a = np.zeros(9)
+            a[:7] = rng.uniform(-0.3, 0.3, 7)
+            obs, *_ = self.gym_env.step(a)
+        if kind == "expert":
+            expert = ScriptedKitchenExpert(self.tasks, self.sites, self.env.data,
+                                           rng.uniform(-cfg.jitter, cfg.jitter, 3))
+            max_frames, tail = cfg.horizon, cfg.tail
+        elif kind == "random":
+            max_frames, tail = cfg.negative_length, None
+        elif kind == "policy":
+            if self.policy is None:
+                raise ValueError("policy episodes need KitchenScriptedSource(config, policy=...)")
+            max_frames, tail = cfg.horizon, 0
+        else:
+            raise ValueError(f"unknown episode kind {kind!r}")
+        ep = Episode(kind=kind, seed=seed, task=self.spec.instruction, images={CAMERA: []})
+        tracker = StageTracker(self.spec)
+        stage = tracker.reset(self.env.data.qpos.copy())
+        first_success = None
+        for t in range(max_frames):
+            state = obs["observation"].astype(np.float32)
+            if kind == "expert":
+                action = expert.act(self.controller)
+            elif kind == "random":
+                action = rng.uniform(-1.0, 1.0, self.action_dim)
+            else:
+                action = np.asarray(self.policy(state), dtype=np.float64)
+            action = np.clip(action, -1.0, 1.0).astype(np.float32)
+            ep.images[CAMERA].append(self.renderer.render(self.env.data)[CAMERA])
+            obs, reward, _, _, _ = self.gym_env.step(action.astype(np.float64))
+            qpos = self.env.data.qpos.copy()
+            success = completed(qpos, self.tasks) == len(self.tasks)
+            ep.state.append(state)
+            ep.action.append(action)
+            ep.reward.append(float(reward))
+            ep.success.append(success)
+            ep.truth_stage.append(stage)
+            ep.truth_grasp.append(False)  # no grasp stage in the kitchen's sub-tasks
+            stage = tracker.update(qpos)
+            if first_success is None and success:
+                first_success = t
+            if tail is not None and first_success is not None and t >= first_success + tail:
+                break
+        return ep
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.gym_env.close()
+
 
 
 def kitchen_dense_reward(ee: np.ndarray, sites: dict[str, np.ndarray], qpos: np.ndarray,

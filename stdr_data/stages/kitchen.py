@@ -2,9 +2,11 @@
 
 A sub-task counts as complete the way gymnasium-robotics' FrankaKitchen-v1 counts it: the joints of
 its object (`OBS_ELEMENT_INDICES`) within `BONUS_THRESH` of their goal (`OBS_ELEMENT_GOALS`), by
-Euclidean distance. Stage k means k sub-tasks are done and the (k+1)-th is being worked on; the
-episode succeeds when the last one is done. The probe is the simulator's qpos (30 values: 9 robot
-joints, 21 object joints).
+Euclidean distance. Each sub-task has two stages, like MetaWorld's one-object tasks: "reach <task>"
+until its object first moves (`MOVED` from where it started, in its joints' units: rad or m), then
+"<task>" until it is done, which starts the next sub-task's reach. Stage 2k therefore means k
+sub-tasks are done; the episode succeeds when the last one is. The probe is the simulator's qpos (30
+values: 9 robot joints, 21 object joints).
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from stdr_data.stages import StageSpec
+
+MOVED = 0.02  # a sub-task's object responds once its joints are this far from their start (rad or m)
 
 INSTRUCTIONS = {
     "microwave": "open the microwave", "kettle": "move the kettle to the top left burner",
@@ -59,7 +63,7 @@ def completed(qpos: np.ndarray, tasks: tuple[str, ...]) -> int:
     return n
 
 
-def _entry(task: str):
+def _done(task: str):
     def entry(qpos: np.ndarray, _start: np.ndarray) -> bool:
         return task_done(qpos, task)
 
@@ -67,9 +71,23 @@ def _entry(task: str):
     return entry
 
 
+def _moved(task: str):
+    indices = _constants()[0][task]
+
+    def entry(qpos: np.ndarray, start: np.ndarray) -> bool:
+        return task_done(qpos, task) or float(np.linalg.norm(np.asarray(qpos)[indices] - start[indices])) >= MOVED
+
+    entry.__name__ = f"{task.replace(' ', '_')}_moved"
+    return entry
+
+
 def stage_spec(tasks: list[str] | tuple[str, ...]) -> StageSpec[np.ndarray]:
     tasks = check_tasks(tasks)
     name = "kitchen-" + "-".join(t.replace(" ", "_") for t in tasks)
     instruction = ", then ".join(INSTRUCTIONS.get(t, t) for t in tasks)
-    return StageSpec(name, instruction, tasks, tuple(_entry(t) for t in tasks[:-1]), None,
-                     notes="stage k: k sub-tasks done in order; success: all done")
+    names = tuple(n for t in tasks for n in (f"reach {t}", t))
+    entries = tuple(e for i, t in enumerate(tasks) for e in ((_moved(t), _done(t)) if i < len(tasks) - 1
+                                                             else (_moved(t),)))
+    return StageSpec(name, instruction, names, entries, None,
+                     notes="per sub-task: reach until its object moves, then work it until done; "
+                           "stage 2k: k sub-tasks done in order; success: all done")
