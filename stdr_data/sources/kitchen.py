@@ -274,8 +274,8 @@ class ScriptedKitchenExpert:
             return back + [(lambda: s + self.BACK_OFF + j, OPEN, 0.02, 0), (lambda: s, OPEN, 0.02, 0),
                            (lambda: s + [-0.30, 0.0, 0.0], OPEN, 0.0, 0)]
         # slide cabinet: from the handle's left, along +x
-        return back + [(lambda: s + [-0.10, -0.12, 0.0] + j, OPEN, 0.02, 0), (lambda: s + [-0.06, 0.0, 0.0], OPEN, 0.02, 0),
-                       (lambda: s + [0.40, 0.0, 0.0], OPEN, 0.0, 0)]
+        return back + [(lambda: s + [-0.10, -0.12, 0.0] + j, OPEN, 0.02, 0),
+                       (lambda: s + [-0.06, 0.0, 0.0], OPEN, 0.02, 0), (lambda: s + [0.40, 0.0, 0.0], OPEN, 0.0, 0)]
 
     def act(self, controller: KitchenController) -> np.ndarray:
         from stdr_data.stages.kitchen import task_distance
