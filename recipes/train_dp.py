@@ -3,6 +3,7 @@
     python -m recipes.train_dp --dataset data/drawer-open --out runs/dp/drawer-open-v3 --config cpu-small
     python -m recipes.train_dp --dataset data/drawer-open --out runs/dp/drawer-open-v3 --config paper --device cuda
     python -m recipes.train_dp --out runs/dp/drawer-open-v3 --eval-only --eval-episodes 50
+    python -m recipes.train_dp --dataset data/drawer-open --out runs/dp/drawer-open-v3 --config cpu-small --resume
 
 Training is LeRobot's own: `lerobot-train --policy.type=diffusion` on the dataset's expert episodes
 (images + state -> action; the random rollouts are left out), no re-implementation. Evaluation
@@ -50,6 +51,8 @@ class Args:
     device: str = "auto"
     seed: int = 0
     num_workers: int = 0
+    save_every: int | None = None  # checkpoint every N steps (default: a fifth of the steps), what --resume continues
+    resume: bool = False  # continue an interrupted training from its last checkpoint (lerobot-train --resume)
     eval_only: bool = False
     eval_episodes: int = 10
     eval_seed: int = 20_000
@@ -74,7 +77,8 @@ def lerobot_train_command(args: Args, device: str) -> list[str]:
            f"--dataset.episodes=[{','.join(map(str, episodes))}]",
            "--policy.type=diffusion", f"--policy.device={device}", "--policy.push_to_hub=false",
            f"--output_dir={args.out / 'train'}", f"--steps={args.steps}", f"--batch_size={args.batch_size}",
-           f"--save_freq={args.steps}", "--env_eval_freq=0", f"--log_freq={max(1, min(200, args.steps // 10))}",
+           f"--save_freq={args.save_every or max(1, args.steps // 5)}", "--env_eval_freq=0",
+           f"--log_freq={max(1, min(200, args.steps // 10))}",
            f"--num_workers={args.num_workers}", "--wandb.enable=false", f"--seed={args.seed}"]
     if args.down_dims:
         cmd.append(f"--policy.down_dims=[{','.join(map(str, args.down_dims))}]")
@@ -85,6 +89,15 @@ def lerobot_train_command(args: Args, device: str) -> list[str]:
     elif args.backbone_weights != "imagenet":
         raise SystemExit(f"--backbone-weights must be 'imagenet' or 'none', got {args.backbone_weights!r}")
     return cmd
+
+
+def resume_command(args: Args) -> list[str]:
+    """lerobot-train continuing the run in <out>/train from its last checkpoint (its own saved config)."""
+    config = args.out / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    if not config.exists():
+        raise SystemExit(f"{config} does not exist: nothing to resume (train without --resume first)")
+    return [str(Path(sys.executable).with_name("lerobot-train")), f"--config_path={config}", "--resume=true",
+            f"--steps={args.steps}"]
 
 
 def evaluate_dp(model_dir: Path, dataset: Path, episodes: int, seed: int, horizon: int, device: str) -> dict:
@@ -146,21 +159,25 @@ def main(argv=None) -> dict:
     device = resolve_device(args.device)
     model_dir = args.out / "train" / "checkpoints" / "last" / "pretrained_model"
     if not args.eval_only:
-        if (args.out / "train").exists():
-            if not args.overwrite:
-                raise SystemExit(f"{args.out / 'train'} exists: --eval-only evaluates it, --overwrite retrains")
-            import shutil
+        if args.resume:
+            cmd = resume_command(args)
+        else:
+            if (args.out / "train").exists():
+                if not args.overwrite:
+                    raise SystemExit(f"{args.out / 'train'} exists: --resume continues it, --eval-only evaluates it, "
+                                     "--overwrite retrains")
+                import shutil
 
-            shutil.rmtree(args.out / "train")
-        args.out.mkdir(parents=True, exist_ok=True)
-        cmd = lerobot_train_command(args, device)
-        (args.out / "lerobot_train_command.txt").write_text(" ".join(cmd) + "\n")
+                shutil.rmtree(args.out / "train")
+            args.out.mkdir(parents=True, exist_ok=True)
+            cmd = lerobot_train_command(args, device)
+            (args.out / "lerobot_train_command.txt").write_text(" ".join(cmd) + "\n")
         t0 = time.time()
-        with (args.out / "lerobot_train.log").open("w") as log:
+        with (args.out / "lerobot_train.log").open("a" if args.resume else "w") as log:
             rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
         if rc != 0:
             raise SystemExit(f"lerobot-train failed (exit {rc}); see {args.out / 'lerobot_train.log'}")
-        print(f"trained DP for {args.steps} steps in {time.time() - t0:.0f} s ({args.out / 'train'})", flush=True)
+        print(f"trained DP to {args.steps} steps in {time.time() - t0:.0f} s ({args.out / 'train'})", flush=True)
     if not model_dir.exists():
         raise SystemExit(f"{model_dir}: no trained policy (train first, without --eval-only)")
     result = evaluate_dp(model_dir, args.dataset, args.eval_episodes, args.eval_seed, args.horizon, device)

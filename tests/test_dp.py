@@ -27,3 +27,7 @@ def test_dp_trains_with_lerobot_and_evaluates_in_sim(button_dataset, tmp_path):
     assert rows == [{"method": "dp", "task": "button-press-v3", "mean": 0.0, "std": 0.0, "seeds": 1}]
     with pytest.raises(SystemExit, match="--eval-only"):
         train_dp.main(["--dataset", str(button_dataset), "--out", str(out), "--steps", "2"])
+    # an interrupted run continues from its last checkpoint, up to the new step count
+    train_dp.main(["--dataset", str(button_dataset), "--out", str(out), "--steps", "3", "--resume",
+                   "--eval-episodes", "1", "--horizon", "2"])
+    assert (out / "train" / "checkpoints" / "000003").is_dir() and (out / "train" / "checkpoints" / "000002").is_dir()
