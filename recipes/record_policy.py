@@ -2,6 +2,7 @@
 
     python -m recipes.record_policy runs/button-press-v3/stdr/seed1 --episodes 10 --out data/bp-policy-seed1
     python -m recipes.train_reward --dataset data/button-press --negatives data/bp-policy-seed1 --out ckpt/bp-hard
+    python -m recipes.record_policy runs/PushCube-v1/stdr/seed0 --episodes 10 --out data/push-policy  # ManiSkill too
 
 A policy that exploits a learned reward visits states the experts and the random rollouts never
 showed the reward model (recipes.diagnose_reward finds them). Recording those rollouts, with the
@@ -56,29 +57,52 @@ def load_policy(run: Path, checkpoint: str = "last", deterministic: bool = True)
     return act
 
 
+def _platform(env: str):
+    """(converter, config(task, camera, size, horizon), camera) of the run's platform."""
+    from stdr_data import convert
+
+    if env == "metaworld":
+        from stdr_data.sources.metaworld import MetaWorldConfig
+
+        return (convert.convert_metaworld,
+                lambda task, cam, size, horizon: MetaWorldConfig(task=task, cameras=(cam,), size=size, horizon=horizon),
+                "corner")
+    if env == "maniskill":
+        from stdr_data.sources.maniskill import CAMERA, ManiSkillConfig
+
+        return (convert.convert_maniskill,
+                lambda task, cam, size, horizon: ManiSkillConfig(task=task, size=size, horizon=horizon), CAMERA)
+    if env == "kitchen":
+        from stdr_data.sources.kitchen import CAMERA, KitchenScriptedConfig
+
+        return (convert.convert_kitchen,
+                lambda task, cam, size, horizon: KitchenScriptedConfig(tasks=tuple(task.split(",")), size=size,
+                                                                       horizon=horizon or 280), CAMERA)
+    raise SystemExit(f"record_policy has no converter for {env!r} runs")
+
+
 def main(argv=None) -> Path:
     import sys
 
     from recipes.train_ppo import load_args
-    from stdr_data.convert import convert_metaworld
     from stdr_data.dataclass_cli import parse_dataclass
     from stdr_data.info import dataset_summary, format_summary
-    from stdr_data.sources.metaworld import MetaWorldConfig
 
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and not argv[0].startswith("-"):
         argv = ["--run", *argv]
     args = parse_dataclass(Args, argv, __doc__)
     run_args = load_args(args.run)
-    if run_args.env != "metaworld":
-        raise SystemExit(f"{args.run}: a {run_args.env} run; record_policy records MetaWorld runs")
-    camera, size = args.camera or "corner", args.size or 128
+    convert, config_for, default_camera = _platform(run_args.env)
+    camera, size = args.camera or default_camera, args.size or 128
     if run_args.reward_checkpoint is not None and (Path(run_args.reward_checkpoint) / "config.json").exists():
         reward_cfg = json.loads((Path(run_args.reward_checkpoint) / "config.json").read_text())
         camera = args.camera or reward_cfg.get("camera", camera)
         size = args.size or run_args.render_size or reward_cfg.get("image_size", size)
-    config = MetaWorldConfig(task=run_args.task, cameras=(camera,), size=size, horizon=run_args.horizon)
-    out = convert_metaworld(config, args.out, episodes=0, negatives=0, seed=args.seed, overwrite=args.overwrite,
+    if camera != default_camera and run_args.env != "metaworld":
+        raise SystemExit(f"{args.run}: {run_args.env} records its {default_camera!r} camera, not {camera!r}")
+    config = config_for(run_args.task, camera, size, run_args.horizon)
+    out = convert(config, args.out, episodes=0, negatives=0, seed=args.seed, overwrite=args.overwrite,
                             progress=args.progress, policy=load_policy(args.run, args.checkpoint, args.deterministic),
                             policy_episodes=args.episodes, policy_name=f"{args.run.resolve()}:{args.checkpoint}")
     print(format_summary(dataset_summary(out)))

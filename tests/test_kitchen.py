@@ -172,3 +172,22 @@ def test_scripted_microwave_expert_and_unsupported_tasks():
         assert not np.allclose(other.state[0], ep.state[0]), "episodes start from different arm poses"
     with pytest.raises(ValueError, match="no scripted kitchen expert for \\['kettle'\\]"):
         KitchenScriptedSource(KitchenScriptedConfig(tasks=("kettle",)))
+
+
+def test_ppo_on_the_kitchen_and_its_rollouts_recorded(tmp_path):
+    """recipes.train_ppo --env kitchen with the dense reward; record_policy writes the policy's
+    rollouts through the scripted source (overview camera, truth stages, kind "policy")."""
+    from recipes import record_policy, train_ppo
+    from stdr_data.info import dataset_summary
+
+    run = train_ppo.main(["--env", "kitchen", "--task", "microwave", "--reward", "dense", "--total-steps", "64",
+                          "--n-envs", "1", "--n-steps", "32", "--batch-size", "32", "--n-epochs", "1",
+                          "--eval-every", "64", "--eval-episodes", "1", "--horizon", "10", "--vec", "dummy",
+                          "--device", "cpu", "--no-progress", "--out", str(tmp_path)])
+    rows = train_ppo.read_eval_csv(run / "eval.csv")
+    assert [r["steps"] for r in rows] == [64] and rows[0]["eval_mean_length"] == 10
+    rec = record_policy.main([str(run), "--episodes", "1", "--size", "32", "--out", str(tmp_path / "rollouts"),
+                              "--no-progress"])
+    s = dataset_summary(rec)
+    assert s["episodes_by_kind"] == {"policy": 1} and s["cameras"] == {"overview": [32, 32]} and s["frames"] == 10
+    assert s["stage_names"] == ["reach microwave", "microwave"]
