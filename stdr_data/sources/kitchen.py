@@ -261,7 +261,7 @@ class ScriptedKitchenExpert:
         back = [(lambda p=ee + self.BACK_OFF: p, OPEN, 0.03, 2)] if self.task_index > 0 else []
         if task == "microwave":
             r0 = s[:2] - MICROWAVE_HINGE_XY
-            door = int(_element_indices()['microwave'][0])
+            door = int(_element_indices()["microwave"][0])
 
             def around_hinge(lead: float = 0.3) -> np.ndarray:
                 q = float(self.data.qpos[door]) - lead  # the door angle, opening towards negative
