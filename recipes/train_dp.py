@@ -181,7 +181,8 @@ def main(argv=None) -> dict:
     if not model_dir.exists():
         raise SystemExit(f"{model_dir}: no trained policy (train first, without --eval-only)")
     result = evaluate_dp(model_dir, args.dataset, args.eval_episodes, args.eval_seed, args.horizon, device)
-    result["steps"] = args.steps
+    train_config = model_dir / "train_config.json"  # the steps it was trained for (--eval-only may not know them)
+    result["steps"] = json.loads(train_config.read_text())["steps"] if train_config.exists() else args.steps
     (args.out / "policy_eval_best.json").write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
     return result

@@ -31,3 +31,6 @@ def test_dp_trains_with_lerobot_and_evaluates_in_sim(button_dataset, tmp_path):
     train_dp.main(["--dataset", str(button_dataset), "--out", str(out), "--steps", "3", "--resume",
                    "--eval-episodes", "1", "--horizon", "2"])
     assert (out / "train" / "checkpoints" / "000003").is_dir() and (out / "train" / "checkpoints" / "000002").is_dir()
+    again = train_dp.main(["--dataset", str(button_dataset), "--out", str(out), "--eval-only", "--eval-episodes", "1",
+                           "--horizon", "2"])
+    assert again["steps"] == 3, "an evaluation reports the steps the policy was trained for"
