@@ -3,6 +3,7 @@
     python -m recipes.eval_policy runs/<task>/<reward>/seed<S>     # for every run (or --evaluate below)
     python -m recipes.table runs/ --out results/table1             # -> table1.md + table1.csv
     python -m recipes.table runs/ --evaluate --episodes 50         # evaluate runs that lack a result first
+    python -m recipes.table runs/ --unavailable vip liv            # rows saying "weights not available here"
 
 Reads every `policy_eval_<checkpoint>.json` under the runs folder (written by recipes.eval_policy).
 Rows are methods (STDR, its ablations, Human-Dense, Sparse, VIP, LIV, DP when present), columns tasks.
@@ -28,6 +29,8 @@ class Args:
     checkpoint: str = "best"
     evaluate: bool = False  # run recipes.eval_policy on runs without a result
     episodes: int = 50
+    unavailable: list[str] | None = None  # methods listed without numbers, e.g. vip liv where no official weights
+    unavailable_reason: str = "weights not available here"
 
 
 def gather(root: Path, checkpoint: str = "best") -> dict[tuple[str, str], list[float]]:
@@ -38,12 +41,19 @@ def gather(root: Path, checkpoint: str = "best") -> dict[tuple[str, str], list[f
     return dict(cells)
 
 
-def render(cells: dict[tuple[str, str], list[float]]) -> tuple[str, list[dict]]:
-    methods = sorted({m for m, _ in cells}, key=reward_sort_key)
+def render(cells: dict[tuple[str, str], list[float]], unavailable: dict[str, str] | None = None
+           ) -> tuple[str, list[dict]]:
+    """Markdown table + CSV rows; `unavailable` methods get a row with their reason instead of numbers
+    (random-initialised VIP/LIV would print meaningless figures)."""
+    unavailable = unavailable or {}
+    methods = sorted({m for m, _ in cells} | set(unavailable), key=reward_sort_key)
     tasks = sorted({t for _, t in cells})
     lines = ["| method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
     rows = []
     for m in methods:
+        if m in unavailable:
+            lines.append(f"| {LABELS.get(m, m)} | " + " | ".join([unavailable[m]] * len(tasks)) + " |")
+            continue
         cols = []
         for t in tasks:
             v = cells.get((m, t))
@@ -89,7 +99,7 @@ def main(argv=None) -> list[dict]:
     if not cells:
         raise SystemExit(f"{args.runs}: no policy_eval_{args.checkpoint}.json found (run recipes.eval_policy, "
                          "or pass --evaluate)")
-    md, rows = render(cells)
+    md, rows = render(cells, {m: args.unavailable_reason for m in args.unavailable or []})
     stem = args.out or args.runs / "table1"
     stem.parent.mkdir(parents=True, exist_ok=True)
     Path(f"{stem}.md").write_text(md)

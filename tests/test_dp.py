@@ -23,8 +23,10 @@ def test_dp_trains_with_lerobot_and_evaluates_in_sim(button_dataset, tmp_path):
     assert (out / "train" / "checkpoints" / "last" / "pretrained_model" / "policy_preprocessor.json").exists()
     assert result["reward"] == "dp" and result["mean_length"] == 3 and result["success_rate"] == 0.0
     assert json.loads((out / "policy_eval_best.json").read_text())["task"] == "button-press-v3"
-    rows = table.main([str(tmp_path), "--out", str(tmp_path / "t1")])
+    rows = table.main([str(tmp_path), "--out", str(tmp_path / "t1"), "--unavailable", "vip", "liv"])
     assert rows == [{"method": "dp", "task": "button-press-v3", "mean": 0.0, "std": 0.0, "seeds": 1}]
+    md = (tmp_path / "t1.md").read_text()
+    assert "| VIP | weights not available here |" in md and "| LIV | weights not available here |" in md
     with pytest.raises(SystemExit, match="--eval-only"):
         train_dp.main(["--dataset", str(button_dataset), "--out", str(out), "--steps", "2"])
     # an interrupted run continues from its last checkpoint, up to the new step count
