@@ -103,8 +103,8 @@ def main(argv=None) -> Path:
         raise SystemExit(f"{args.run}: {run_args.env} records its {default_camera!r} camera, not {camera!r}")
     config = config_for(run_args.task, camera, size, run_args.horizon)
     out = convert(config, args.out, episodes=0, negatives=0, seed=args.seed, overwrite=args.overwrite,
-                            progress=args.progress, policy=load_policy(args.run, args.checkpoint, args.deterministic),
-                            policy_episodes=args.episodes, policy_name=f"{args.run.resolve()}:{args.checkpoint}")
+                  progress=args.progress, policy=load_policy(args.run, args.checkpoint, args.deterministic),
+                  policy_episodes=args.episodes, policy_name=f"{args.run.resolve()}:{args.checkpoint}")
     print(format_summary(dataset_summary(out)))
     return out
 
