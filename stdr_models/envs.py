@@ -72,7 +72,8 @@ class EnvSpec:
         if self.env == "kitchen":
             from stdr_data.sources.kitchen import KitchenTaskEnv
 
-            return KitchenTaskEnv(self.task.split(","), horizon=self.horizon, terminate_on_success=terminate_on_success)
+            return KitchenTaskEnv(self.task.split(","), horizon=self.horizon, terminate_on_success=terminate_on_success,
+                                  truth=truth)
         from stdr_data.sources.metaworld import MetaWorldTaskEnv
 
         return MetaWorldTaskEnv(self.task, horizon=self.horizon, terminate_on_success=terminate_on_success,

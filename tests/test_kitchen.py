@@ -119,7 +119,7 @@ def test_dense_reward_rises_on_a_scripted_approach():
     from stdr_data.sources.kitchen import KitchenController
     from stdr_models.envs import EnvSpec
 
-    env = EnvSpec("kitchen", "microwave,kettle", horizon=80).make()
+    env = EnvSpec("kitchen", "microwave,kettle", horizon=80).make(truth=True)
     obs, info = env.reset(seed=0)
     assert obs.shape == (59,) and info["truth_stage"] == 0
     m, d = env.env.model, env.env.data

@@ -27,6 +27,18 @@ class Episode:
     truth_grasp: list[bool] = field(default_factory=list)
     retries: int = 0  # failed expert attempts before this one (experts only)
 
+    def add(self, images: dict[str, np.ndarray], state: np.ndarray, action: np.ndarray, reward: float,
+            success: bool, stage: int, grasp: bool) -> None:
+        """Append frame t: its images and state, the action taken, what it led to, and the truth at t."""
+        for cam, img in images.items():
+            self.images[cam].append(img)
+        self.state.append(np.asarray(state, dtype=np.float32))
+        self.action.append(action)
+        self.reward.append(float(reward))
+        self.success.append(bool(success))
+        self.truth_stage.append(int(stage))
+        self.truth_grasp.append(bool(grasp))
+
     def __len__(self) -> int:
         return len(self.action)
 

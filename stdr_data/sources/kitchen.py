@@ -31,7 +31,7 @@ import numpy as np
 
 from stdr_data.render import CameraRenderer, check_size
 from stdr_data.sources.episode import Episode
-from stdr_data.sources.simulator import SeedStream, SimulatorSource
+from stdr_data.sources.simulator import EpisodeLength, SeedStream, SimulatorSource
 from stdr_data.stages import StageSpec, StageTracker
 from stdr_data.stages.kitchen import check_tasks, completed, stage_spec
 
@@ -105,32 +105,20 @@ class KitchenMinariConfig:
             check_tasks(self.tasks)
 
 
-class KitchenMinariSource(SimulatorSource):
-    """Replays a Minari kitchen dataset's episodes in the simulator, one `expert_episode(slot)` each."""
+class _KitchenSource(SimulatorSource):
+    """What both kitchen sources share: FrankaKitchen-v1 made for `tasks`, the overview camera's
+    renderer, 12 fps (the env's 12.5 Hz control), the 59-d state and 9-d action."""
 
-    def __init__(self, config: KitchenMinariConfig) -> None:
-        import gymnasium as gym
+    def _open(self, tasks, size: int, **make_kwargs) -> None:
         import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
-        self.config = config
-        self.dataset = load_minari(config.dataset)
-        tasks = config.tasks or dataset_tasks(self.dataset)
-        if not tasks:
-            raise ValueError(f"{config.dataset}: the dataset does not record its tasks_to_complete; pass --tasks")
         self.tasks = check_tasks(tasks)
         self.spec: StageSpec = stage_spec(self.tasks)
-        self.gym_env = gym.make(ENV_ID, tasks_to_complete=list(self.tasks))
+        self.gym_env = gym.make(ENV_ID, tasks_to_complete=list(self.tasks), **make_kwargs)
         self.env = self.gym_env.unwrapped
-        self.fps = int(round(1.0 / self.env.robot_env.dt))  # 12.5 Hz control, stored as 12 fps
-        self.renderer = CameraRenderer(self.env.model, [CAMERA], config.size, config.size,
-                                       free_cameras={CAMERA: overview_camera()})
-        self.episode_ids = sorted(int(i) for i in self.dataset.episode_indices)
-        if config.max_episodes is not None:
-            self.episode_ids = self.episode_ids[: config.max_episodes]
-        if not self.episode_ids:
-            raise ValueError(f"{config.dataset}: no episodes")
-        self.num_episodes = len(self.episode_ids)
+        self.fps = int(round(1.0 / self.env.robot_env.dt))
+        self.renderer = CameraRenderer(self.env.model, [CAMERA], size, size, free_cameras={CAMERA: overview_camera()})
 
     @property
     def state_dim(self) -> int:
@@ -139,6 +127,28 @@ class KitchenMinariSource(SimulatorSource):
     @property
     def action_dim(self) -> int:
         return int(self.gym_env.action_space.shape[0])
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.gym_env.close()
+
+
+class KitchenMinariSource(_KitchenSource):
+    """Replays a Minari kitchen dataset's episodes in the simulator, one `expert_episode(slot)` each."""
+
+    def __init__(self, config: KitchenMinariConfig) -> None:
+        self.config = config
+        self.dataset = load_minari(config.dataset)
+        tasks = config.tasks or dataset_tasks(self.dataset)
+        if not tasks:
+            raise ValueError(f"{config.dataset}: the dataset does not record its tasks_to_complete; pass --tasks")
+        self._open(tasks, config.size)
+        self.episode_ids = sorted(int(i) for i in self.dataset.episode_indices)
+        if config.max_episodes is not None:
+            self.episode_ids = self.episode_ids[: config.max_episodes]
+        if not self.episode_ids:
+            raise ValueError(f"{config.dataset}: no episodes")
+        self.num_episodes = len(self.episode_ids)
 
     def _render(self, obs: np.ndarray) -> np.ndarray:
         import mujoco
@@ -153,7 +163,7 @@ class KitchenMinariSource(SimulatorSource):
         ep_id = self.episode_ids[slot]
         data = next(iter(self.dataset.iterate_episodes([ep_id])))
         obs = data.observations["observation"] if isinstance(data.observations, dict) else data.observations
-        obs, actions = np.asarray(obs), np.asarray(data.actions)
+        obs, actions, rewards = np.asarray(obs), np.asarray(data.actions), np.asarray(data.rewards)
         n = len(actions)
         if len(obs) != n + 1:
             raise ValueError(f"{self.config.dataset} episode {ep_id}: {len(obs)} observations for {n} actions "
@@ -165,14 +175,9 @@ class KitchenMinariSource(SimulatorSource):
                      images={CAMERA: []})
         tracker = StageTracker(self.spec)
         stage = tracker.reset(qpos[0])
-        for t in range(n):
-            ep.images[CAMERA].append(self._render(obs[t]))
-            ep.state.append(obs[t].astype(np.float32))
-            ep.action.append(actions[t].astype(np.float32))
-            ep.reward.append(float(np.asarray(data.rewards)[t]))
-            ep.success.append(bool(success[t]))
-            ep.truth_stage.append(stage)
-            ep.truth_grasp.append(False)  # no grasp labels for the kitchen
+        for t in range(n):  # no grasp labels for the kitchen
+            ep.add({CAMERA: self._render(obs[t])}, obs[t], actions[t].astype(np.float32), float(rewards[t]),
+                   bool(success[t]), stage, False)
             stage = tracker.update(qpos[t + 1])
         return ep
 
@@ -180,10 +185,6 @@ class KitchenMinariSource(SimulatorSource):
         raise ValueError("a Minari kitchen conversion has no random rollouts (--negatives 0)")
 
     policy_episode = random_episode
-
-    def close(self) -> None:
-        self.renderer.close()
-        self.gym_env.close()
 
 
 # The site each sub-task's object is handled at (the end effector's target for the reach term).
@@ -193,6 +194,14 @@ TASK_SITES = {"microwave": "microhandle_site", "kettle": "kettle_site", "light s
 SCRIPTED_TASKS = ("microwave", "light switch", "slide cabinet")
 MICROWAVE_HINGE_XY = np.array([-1.128, 0.455])  # the door's hinge axis (vertical), from the kitchen model
 OPEN, CLOSE = 1.0, -1.0  # finger velocity actions
+
+
+def check_scripted_tasks(tasks) -> tuple[str, ...]:
+    unsupported = [t for t in tasks if t not in SCRIPTED_TASKS]
+    if unsupported:
+        raise ValueError(f"no scripted kitchen expert for {unsupported}; scripted sub-tasks: "
+                         f"{', '.join(SCRIPTED_TASKS)} (other sub-tasks come from Minari datasets: --minari)")
+    return tuple(tasks)
 
 
 def _element_indices() -> dict:
@@ -245,10 +254,7 @@ class ScriptedKitchenExpert:
     FINISHED = 0.1  # distance to the sub-task's goal (FrankaKitchen counts it done below 0.3)
 
     def __init__(self, tasks: tuple[str, ...], sites: dict[str, int], data, jitter: np.ndarray) -> None:
-        unsupported = [t for t in tasks if t not in SCRIPTED_TASKS]
-        if unsupported:
-            raise ValueError(f"no scripted kitchen expert for {unsupported}; scripted sub-tasks: "
-                             f"{', '.join(SCRIPTED_TASKS)} (other sub-tasks come from Minari datasets: --minari)")
+        check_scripted_tasks(tasks)
         self.tasks, self.sites, self.data, self.jitter = tasks, sites, data, jitter
         self.task_index, self.plan, self.step, self.dwell = -1, [], 0, 0
 
@@ -325,40 +331,27 @@ class KitchenScriptedConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
-class KitchenScriptedSource(SimulatorSource):
+class KitchenScriptedSource(_KitchenSource):
     """Scripted kitchen experts, random rollouts and policy rollouts on FrankaKitchen-v1, recorded
     like the Minari replays: overview camera, the 59-d observation, the env's reward, success when
     every sub-task is done, truth stages."""
 
     def __init__(self, config: KitchenScriptedConfig, policy=None) -> None:
-        import gymnasium_robotics
         import mujoco
 
-        gym.register_envs(gymnasium_robotics)
+        if policy is None:  # fail now, not at the first expert episode
+            check_scripted_tasks(config.tasks)
         self.config, self.policy = config, policy
-        self.tasks = check_tasks(config.tasks)
-        self.spec: StageSpec = stage_spec(self.tasks)
-        self.gym_env = gym.make(ENV_ID, tasks_to_complete=list(self.tasks), terminate_on_tasks_completed=False,
-                                max_episode_steps=config.horizon + config.warmup, disable_env_checker=True)
-        self.env = self.gym_env.unwrapped
-        self.fps = int(round(1.0 / self.env.robot_env.dt))
+        self._open(config.tasks, config.size, terminate_on_tasks_completed=False,
+                   max_episode_steps=config.horizon + config.warmup, disable_env_checker=True)
         self.controller = KitchenController(self.env)
         self.sites = {t: mujoco.mj_name2id(self.env.model, mujoco.mjtObj.mjOBJ_SITE, TASK_SITES[t]) for t in self.tasks}
-        self.renderer = CameraRenderer(self.env.model, [CAMERA], config.size, config.size,
-                                       free_cameras={CAMERA: overview_camera()})
-        if policy is None:  # fail now, not at the first expert episode
-            ScriptedKitchenExpert(self.tasks, self.sites, self.env.data, np.zeros(3))
-
-    @property
-    def state_dim(self) -> int:
-        return 59
-
-    @property
-    def action_dim(self) -> int:
-        return int(self.gym_env.action_space.shape[0])
 
     def rollout(self, kind: str, seed: int) -> Episode:
+        """One episode of `kind`, as long as `EpisodeLength` says, after `warmup` un-recorded arm steps."""
         cfg = self.config
+        length = EpisodeLength(kind, horizon=cfg.horizon, tail=cfg.tail, negative_length=cfg.negative_length,
+                               has_policy=self.policy is not None, source="KitchenScriptedSource")
         rng = np.random.default_rng(seed)
         obs, _ = self.gym_env.reset(seed=seed)
         for _ in range(cfg.warmup):
@@ -368,49 +361,28 @@ class KitchenScriptedSource(SimulatorSource):
         if kind == "expert":
             expert = ScriptedKitchenExpert(self.tasks, self.sites, self.env.data,
                                            rng.uniform(-cfg.jitter, cfg.jitter, 3))
-            max_frames, tail = cfg.horizon, cfg.tail
-        elif kind == "random":
-            max_frames, tail = cfg.negative_length, None
-        elif kind == "policy":
-            if self.policy is None:
-                raise ValueError("policy episodes need KitchenScriptedSource(config, policy=...)")
-            max_frames, tail = cfg.horizon, 0
-        else:
-            raise ValueError(f"unknown episode kind {kind!r}")
         ep = Episode(kind=kind, seed=seed, task=self.spec.instruction, images={CAMERA: []})
         tracker = StageTracker(self.spec)
         stage = tracker.reset(self.env.data.qpos.copy())
-        first_success = None
-        for t in range(max_frames):
-            state = obs["observation"].astype(np.float32)
+        for t in range(length.max_frames):
+            state = obs["observation"].astype(np.float32)  # a copy: the env updates its observation in place
             if kind == "expert":
                 action = expert.act(self.controller)
             elif kind == "random":
                 action = rng.uniform(-1.0, 1.0, self.action_dim)
             else:
-                action = np.asarray(self.policy(state), dtype=np.float64)
-            action = np.clip(action, -1.0, 1.0).astype(np.float32)
-            ep.images[CAMERA].append(self.renderer.render(self.env.data)[CAMERA])
-            obs, reward, _, _, _ = self.gym_env.step(action.astype(np.float64))
+                action = self.policy(state)
+            action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+            image = self.renderer.render(self.env.data)[CAMERA]
+            obs, reward, _, _, _ = self.gym_env.step(action)
             qpos = self.env.data.qpos.copy()
             success = completed(qpos, self.tasks) == len(self.tasks)
-            ep.state.append(state)
-            ep.action.append(action)
-            ep.reward.append(float(reward))
-            ep.success.append(success)
-            ep.truth_stage.append(stage)
-            ep.truth_grasp.append(False)  # no grasp stage in the kitchen's sub-tasks
+            # no grasp stage in the kitchen's sub-tasks
+            ep.add({CAMERA: image}, state, action.astype(np.float32), float(reward), success, stage, False)
             stage = tracker.update(qpos)
-            if first_success is None and success:
-                first_success = t
-            if tail is not None and first_success is not None and t >= first_success + tail:
+            if length.done(t, success):
                 break
         return ep
-
-    def close(self) -> None:
-        self.renderer.close()
-        self.gym_env.close()
-
 
 
 def kitchen_dense_reward(ee: np.ndarray, sites: dict[str, np.ndarray], qpos: np.ndarray,
@@ -434,13 +406,13 @@ def kitchen_dense_reward(ee: np.ndarray, sites: dict[str, np.ndarray], qpos: np.
 class KitchenTaskEnv(gym.Env):
     """FrankaKitchen-v1 for RL, like MetaWorldTaskEnv: the 59-d state observation, the dense reward
     above (`reward_scale` 1), `info["is_success"]` when every sub-task is done, the truth stage
-    (evaluation only), a horizon, and episodes that end at success. MuJoCo renders on demand through
+    (with `truth`; evaluation only), a horizon, and episodes that end at success. MuJoCo renders on demand through
     the one tuned renderer; `render_camera` gives the overview camera the converter records."""
 
     reward_scale = 1.0
 
     def __init__(self, tasks: tuple[str, ...] | list[str], horizon: int | None = None,
-                 terminate_on_success: bool = True) -> None:
+                 terminate_on_success: bool = True, truth: bool = False) -> None:
         import gymnasium_robotics
         import mujoco
 
@@ -456,7 +428,7 @@ class KitchenTaskEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (59,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self._env.action_space.shape[0],), np.float32)
         self.stage_spec: StageSpec = stage_spec(self.tasks)
-        self._tracker = StageTracker(self.stage_spec)
+        self._tracker = StageTracker(self.stage_spec) if truth else None
         model = self.env.model
         self._ee = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "end_effector")
         self._sites = {t: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, TASK_SITES[t]) for t in self.tasks}
@@ -482,15 +454,19 @@ class KitchenTaskEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options=None):
         self._t = 0
         obs, _ = self._env.reset(seed=self._seeds.next(seed))
-        stage = self._tracker.reset(self.env.data.qpos.copy())
-        return obs["observation"].astype(np.float32), {"is_success": False, "truth_stage": stage, "truth_grasp": False}
+        info = {"is_success": False}
+        if self._tracker is not None:
+            info |= {"truth_stage": self._tracker.reset(self.env.data.qpos.copy()), "truth_grasp": False}
+        return obs["observation"].astype(np.float32), info
 
     def step(self, action):
         obs, _, _, _, _ = self._env.step(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
         self._t += 1
-        qpos = self.env.data.qpos.copy()
+        qpos = self.env.data.qpos
         success = completed(qpos, self.tasks) == len(self.tasks)
-        info = {"is_success": success, "truth_stage": self._tracker.update(qpos), "truth_grasp": False}
+        info = {"is_success": success}
+        if self._tracker is not None:
+            info |= {"truth_stage": self._tracker.update(qpos.copy()), "truth_grasp": False}
         terminated = self.terminate_on_success and success
         return obs["observation"].astype(np.float32), self.dense_reward(), terminated, self._t >= self.horizon, info
 

@@ -27,7 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 from stdr_data.sources.episode import Episode
-from stdr_data.sources.simulator import SeedStream, SimulatorSource
+from stdr_data.sources.simulator import EpisodeLength, SeedStream, SimulatorSource
 from stdr_data.stages import StageSpec, StageTracker
 from stdr_data.stages.maniskill import ManiSkillProbe, ManiSkillProbeReader, check_task, stage_spec
 
@@ -234,29 +234,19 @@ class ManiSkillSource(SimulatorSource):
         return int(self.gym_env.action_space.shape[-1])
 
     def rollout(self, kind: str, seed: int) -> Episode:
-        """Experts stop `tail` frames after the first success or at the horizon; random rollouts run
-        `negative_length` frames; policy rollouts end at success or the horizon."""
+        """One episode of `kind`, as long as `EpisodeLength` says."""
         cfg = self.config
+        length = EpisodeLength(kind, horizon=self.horizon, tail=cfg.tail, negative_length=cfg.negative_length,
+                               has_policy=self.policy is not None, source="ManiSkillSource")
         obs, _ = self.gym_env.reset(seed=seed)
         self.expert.reset()
         rng = np.random.default_rng(seed)
         low, high = self.gym_env.action_space.low.reshape(-1), self.gym_env.action_space.high.reshape(-1)
-        if kind == "expert":
-            max_frames, tail = self.horizon, cfg.tail
-        elif kind == "random":
-            max_frames, tail = min(cfg.negative_length, self.horizon), None
-        elif kind == "policy":
-            if self.policy is None:
-                raise ValueError("policy episodes need ManiSkillSource(config, policy=...)")
-            max_frames, tail = self.horizon, 0
-        else:
-            raise ValueError(f"unknown episode kind {kind!r}")
         ep = Episode(kind=kind, seed=seed, task=self.spec.instruction, images={CAMERA: []})
         tracker = StageTracker(self.spec)
         probe = self._probes.read(after_reset=True)
         stage = tracker.reset(probe)
-        first_success: int | None = None
-        for t in range(max_frames):
+        for t in range(length.max_frames):
             rgb, state = split_observation(obs)
             if kind == "expert":
                 action = self.expert.act(probe)
@@ -267,18 +257,10 @@ class ManiSkillSource(SimulatorSource):
             action = np.clip(action, low, high)
             obs, reward, _, _, info = self.gym_env.step(action[None])
             success = bool(info["success"][0])
-            ep.images[CAMERA].append(rgb)
-            ep.state.append(state)
-            ep.action.append(action)
-            ep.reward.append(float(reward[0]))
-            ep.success.append(success)
-            ep.truth_stage.append(stage)
-            ep.truth_grasp.append(probe.grasp)
+            ep.add({CAMERA: rgb}, state, action, float(reward[0]), success, stage, probe.grasp)
             probe = self._probes.read()
             stage = tracker.update(probe)
-            if first_success is None and success:
-                first_success = t
-            if tail is not None and first_success is not None and t >= first_success + tail:
+            if length.done(t, success):
                 break
         return ep
 

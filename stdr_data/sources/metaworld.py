@@ -19,12 +19,14 @@ import numpy as np
 
 from stdr_data.render import CameraRenderer, check_cameras, check_size
 from stdr_data.sources.episode import Episode
-from stdr_data.sources.simulator import SeedStream, SimulatorSource
+from stdr_data.sources.simulator import EpisodeLength, SeedStream, SimulatorSource
 from stdr_data.stages import StageSpec, StageTracker
 from stdr_data.stages.metaworld import MetaWorldProbeReader, stage_spec
 
 PLATFORM = "metaworld"
 ROBOT_TYPE = "sawyer"
+
+
 def v3_tasks() -> list[str]:
     import metaworld
 
@@ -180,56 +182,38 @@ class MetaWorldSource(SimulatorSource):
         return seeded_reset(self.env, seed)
 
     def rollout(self, kind: str, seed: int, render: bool = True) -> Episode:
-        """Record one episode. Experts stop `tail` frames after the first success or at the horizon;
-        random rollouts run `negative_length` frames; policy rollouts end at success (as in RL) or
-        the horizon."""
+        """Record one episode of `kind`, as long as `EpisodeLength` says (`render=False`: no frames)."""
         cfg = self.config
+        length = EpisodeLength(kind, horizon=self.horizon, tail=cfg.tail, negative_length=cfg.negative_length,
+                               has_policy=self.policy is not None, source="MetaWorldSource")
         obs = self.reset(seed)
         if kind == "expert":
             policy: Callable[[np.ndarray], np.ndarray] = self.expert.get_action
-            max_frames, stop_after_success = self.horizon, True
         elif kind == "random":
             rng = np.random.default_rng(seed)
             low, high = self.env.action_space.low, self.env.action_space.high
 
             def policy(_obs: np.ndarray) -> np.ndarray:
                 return rng.uniform(low, high)
-
-            max_frames, stop_after_success = min(cfg.negative_length, self.horizon), False
-        elif kind == "policy":
-            if self.policy is None:
-                raise ValueError("policy episodes need MetaWorldSource(config, policy=...)")
-            policy, max_frames, stop_after_success = self.policy, self.horizon, True
         else:
-            raise ValueError(f"unknown episode kind {kind!r}")
+            policy = self.policy
 
         ep = Episode(kind=kind, seed=seed, task=self.spec.instruction,
                      images={cam: [] for cam in cfg.cameras})
         tracker = StageTracker(self.spec)
         probe = self._probes.read()
         stage = tracker.reset(probe)
-        first_success: int | None = None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the experts warn when their gains saturate the action
-            for t in range(max_frames):
-                if render:
-                    for cam, img in self.renderer.render(self.env.data).items():
-                        ep.images[cam].append(img)
+            for t in range(length.max_frames):
+                images = self.renderer.render(self.env.data) if render else {}
                 action = np.clip(np.asarray(policy(obs), dtype=np.float32), -1.0, 1.0)
                 next_obs, reward, _, _, info = self.env.step(action)
-                ep.state.append(np.asarray(obs, dtype=np.float32))
-                ep.action.append(action)
-                ep.reward.append(float(reward))
-                ep.success.append(bool(info["success"]))
-                ep.truth_stage.append(stage)
-                ep.truth_grasp.append(probe.grasp)
+                ep.add(images, obs, action, float(reward), bool(info["success"]), stage, probe.grasp)
                 probe = self._probes.read()
                 stage = tracker.update(probe)
                 obs = next_obs
-                if first_success is None and info["success"]:
-                    first_success = t
-                tail = 0 if kind == "policy" else cfg.tail
-                if stop_after_success and first_success is not None and t >= first_success + tail:
+                if length.done(t, bool(info["success"])):
                     break
         return ep
 

@@ -24,6 +24,32 @@ class ExpertFailed(RuntimeError):
     pass
 
 
+class EpisodeLength:
+    """When a rollout of one kind stops, the same on every platform: experts `tail` frames after the
+    first success or at the horizon; random rollouts after `negative_length` frames (at most the
+    horizon); policy rollouts at success (as in RL) or the horizon."""
+
+    def __init__(self, kind: str, *, horizon: int, tail: int, negative_length: int, has_policy: bool,
+                 source: str) -> None:
+        if kind == "expert":
+            self.max_frames, self.tail = horizon, tail
+        elif kind == "random":
+            self.max_frames, self.tail = min(negative_length, horizon), None
+        elif kind == "policy":
+            if not has_policy:
+                raise ValueError(f"policy episodes need {source}(config, policy=...)")
+            self.max_frames, self.tail = horizon, 0
+        else:
+            raise ValueError(f"unknown episode kind {kind!r}")
+        self.first_success: int | None = None
+
+    def done(self, t: int, success: bool) -> bool:
+        """After frame t (whose action led to `success`): stop here?"""
+        if self.first_success is None and success:
+            self.first_success = t
+        return self.tail is not None and self.first_success is not None and t >= self.first_success + self.tail
+
+
 class SimulatorSource:
     def rollout(self, kind: str, seed: int) -> Episode:
         raise NotImplementedError
