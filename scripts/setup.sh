@@ -74,8 +74,14 @@ if [ ! -x "$VENV/bin/python" ]; then
   echo "setup: creating $VENV with $PY"
   "$PY" -m venv "$VENV"
 fi
-echo "setup: installing stdr[$EXTRAS] into $VENV (first time: a few minutes, ~6 GB with torch)"
-"$VENV/bin/python" -m pip install -q --upgrade pip
-"$VENV/bin/python" -m pip install -q -e ".[$EXTRAS]"
+free_mb=$(df -Pm . | awk 'NR==2 {print $4}')
+if [ -n "$free_mb" ] && [ "$free_mb" -lt 9000 ]; then
+  echo "setup: warning: ${free_mb} MB free here; the install needs about 8 GB (torch's CUDA build)" >&2
+fi
+echo "setup: installing stdr[$EXTRAS] into $VENV (first time: a few minutes, ~8 GB with torch)"
+# --no-cache-dir: pip's wheel cache would hold a second copy of torch's CUDA build (several GB), and
+# a CI disk that runs out mid-install fails the whole run.
+"$VENV/bin/python" -m pip install -q --no-cache-dir --upgrade pip
+"$VENV/bin/python" -m pip install -q --no-cache-dir -e ".[$EXTRAS]"
 echo "$want" > "$STAMP"
 echo "setup: done"
