@@ -4,7 +4,8 @@
         --vip checkpoints/vip-droid --liv checkpoints/liv-droid --clips open_00.mp4 open_01.mp4 --out results/real_video
 
 Successful clips (the folder's clips; `--clips` picks the held-out ones, so the reward models can be
-trained on the others) are drawn as mean ± std over normalised time; failure clips one by one.
+trained on the others, or `--checkpoint-per-clip` gives one model per clip trained without it)
+are drawn as mean ± std over normalised time; failure clips one by one.
 Real failures do not come with the data, so they are built from each successful clip:
 - truncated: only its first `--truncate` fraction (the task is never completed);
 - reversed: played backwards (the task is undone);
@@ -28,6 +29,9 @@ import numpy as np
 @dataclass
 class Args:
     checkpoint: Path | None = None  # STDR checkpoint
+    # or a folder of STDR checkpoints named after each clip's stem, each trained without that clip
+    # (recipes.real_video_folds): every clip is then scored by the model that never saw it
+    checkpoint_per_clip: Path | None = None
     videos: Path = Path("../shared/data/droid")
     index: Path | None = None  # default: <videos>/index.json
     clips: list[str] = field(default_factory=list)  # clip files to evaluate (default: all)
@@ -95,8 +99,18 @@ def main(argv=None) -> dict:
             raise SystemExit(f"{args.videos}: no clips {sorted(unknown)} in the index")
         clips = [c for c in clips if c.path.name in args.clips]
     methods: dict = {}
+    if args.checkpoint and args.checkpoint_per_clip:
+        raise SystemExit("give --checkpoint or --checkpoint-per-clip, not both")
     if args.checkpoint:
         methods["STDR"] = STDRReward.from_pretrained(args.checkpoint, device=args.device)
+    per_clip: dict[str, Path] = {}
+    if args.checkpoint_per_clip:
+        per_clip = {c.path.name: args.checkpoint_per_clip / c.path.stem for c in clips}
+        missing = [name for name, p in per_clip.items() if not (p / "config.json").exists()]
+        if missing:
+            raise SystemExit(f"{args.checkpoint_per_clip}: no checkpoint for {', '.join(missing)} "
+                             f"(expected <folder>/<clip stem>/config.json)")
+        methods["STDR"] = None  # loaded per clip below
     for name, path in (("VIP", args.vip), ("LIV", args.liv)):
         if path:
             methods[name] = GoalReward.from_pretrained(path, device=args.device)
@@ -104,6 +118,8 @@ def main(argv=None) -> dict:
         raise SystemExit("nothing to evaluate: give --checkpoint and/or --vip / --liv")
     curves: dict[str, dict[str, list]] = {m: {"success": [], "failure": []} for m in methods}
     for clip in clips:
+        if per_clip:
+            methods["STDR"] = STDRReward.from_pretrained(per_clip[clip.path.name], device=args.device)
         for name, reward in methods.items():
             frames = decode(clip.path, reward.image_size)
             score = (lambda f, r=reward: stdr_curve(r, f)) if name == "STDR" else (lambda f, r=reward: goal_curve(r, f))

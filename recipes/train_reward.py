@@ -76,19 +76,14 @@ def load_negatives(path: Path, camera: str, size: int, encoder: str, pretrained:
     return failed
 
 
-def main(argv=None) -> Path:
+def build_config(args: Args, device: str):
+    """The STDRConfig for `args.dataset` (its camera, size, label names, grasp stage): (cfg, camera, size)."""
     from stdr_data import contract as C
-    from stdr_data.dataclass_cli import parse_dataclass
     from stdr_data.info import dataset_summary
     from stdr_models.configuration_stdr import STDRConfig
     from stdr_models.encoders import FrozenEncoder
-    from stdr_models.features import VIEWS, dataset_fingerprint, load_episodes
-    from stdr_models.training import train_stdr
+    from stdr_models.features import dataset_fingerprint
 
-    args = parse_dataclass(Args, argv, __doc__)
-    device = resolve_device(args.device)
-    if args.out.exists() and any(args.out.iterdir()) and not args.overwrite:
-        raise SystemExit(f"{args.out} exists: pass --overwrite to replace it")
     summary = dataset_summary(args.dataset)
     meta = json.loads((args.dataset / "meta" / C.STDR_META_FILE).read_text())
     camera = args.camera or next(iter(summary["cameras"]))
@@ -111,6 +106,19 @@ def main(argv=None) -> Path:
                      dataset_fingerprint=dataset_fingerprint(args.dataset), label_source=label_source,
                      learning_rate=args.learning_rate, epochs=args.epochs, batch_size=args.batch_size, seed=args.seed,
                      device=device)
+    return cfg, camera, size
+
+
+def main(argv=None) -> Path:
+    from stdr_data.dataclass_cli import parse_dataclass
+    from stdr_models.features import VIEWS, dataset_fingerprint, load_episodes
+    from stdr_models.training import train_stdr
+
+    args = parse_dataclass(Args, argv, __doc__)
+    device = resolve_device(args.device)
+    if args.out.exists() and any(args.out.iterdir()) and not args.overwrite:
+        raise SystemExit(f"{args.out} exists: pass --overwrite to replace it")
+    cfg, camera, size = build_config(args, device)
     t0 = time.perf_counter()
     views = VIEWS if args.consistency else ("plain",)
     episodes = load_episodes(args.dataset, encoder=args.encoder, pretrained=not args.random_encoder,
