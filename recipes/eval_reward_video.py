@@ -13,8 +13,8 @@ Real failures do not come with the data, so they are built from each successful 
 Rewards are per frame from each method's online API, without any success signal; VIP's is the
 value -||φ(o_t) - φ(g)|| (its reward is that value's change). Every method's curves are min-max
 normalised over all its clips so the methods share an axis. Writes reward_video.png and
-reward_video.json (final normalised reward on successes vs failures and the AUROC separating them
-by it, value-order correlation, per clip).
+reward_video.json (final normalised reward on successes vs failures and the AUROCs separating them
+by it and by the value-order correlation, overall and per kind of failure, per clip).
 """
 
 from __future__ import annotations
@@ -40,6 +40,9 @@ class Args:
     truncate: float = 0.5
     out: Path = Path("results/real_video")
     device: str = "auto"
+
+
+FAILURE_COLOURS = {"truncated": "tab:orange", "reversed": "tab:red", "mismatched": "tab:purple"}
 
 
 def stdr_curve(reward, frames: np.ndarray) -> np.ndarray:
@@ -147,9 +150,16 @@ def main(argv=None) -> dict:
         ax.fill_between(t, succ.mean(0) - succ.std(0), succ.mean(0) + succ.std(0), color="tab:blue", alpha=0.25)
         ax.set_title(f"{name}: successful clips (n={len(succ)})")
         ax = axes[row, 1]
-        for label, y in curves[name]["failure"]:
-            ax.plot(np.linspace(0, 1, len(y)), norm(y), lw=1, label=label)
-        ax.set_title(f"{name}: failure clips")
+        failures = curves[name]["failure"]
+        by_kind = len(failures) > 8  # too many for a legend entry each: one colour per kind of failure
+        seen = set()
+        for label, y in failures:
+            kind = label.rsplit(" ", 1)[-1]
+            style = {"color": FAILURE_COLOURS.get(kind, "tab:gray"), "alpha": 0.6} if by_kind else {}
+            ax.plot(np.linspace(0, 1, len(y)), norm(y), lw=1, label=None if by_kind and kind in seen else
+                    (kind if by_kind else label), **style)
+            seen.add(kind)
+        ax.set_title(f"{name}: failure clips (n={len(failures)})")
         ax.legend(fontsize=6)
         for ax in axes[row]:
             ax.set_xlabel("normalised time")
@@ -163,6 +173,15 @@ def main(argv=None) -> dict:
             # success vs failure clips by their final (normalised) reward: 1.0 = every success ends higher
             "auroc_final": auroc(np.array([norm(y)[-1] for _, y in curves[name]["success"]]),
                                  np.array([norm(y)[-1] for _, y in curves[name]["failure"]])),
+            # ... and by their value-order correlation: 1.0 = every success rises more than any failure
+            "auroc_voc": auroc(np.array([spearman(y) for _, y in curves[name]["success"]]),
+                               np.array([spearman(y) for _, y in curves[name]["failure"]])),
+            "by_failure_kind": {kind: {
+                "auroc_final": auroc(np.array([norm(y)[-1] for _, y in curves[name]["success"]]),
+                                     np.array([norm(y)[-1] for lab, y in failures if lab.endswith(kind)])),
+                "auroc_voc": auroc(np.array([spearman(y) for _, y in curves[name]["success"]]),
+                                   np.array([spearman(y) for lab, y in failures if lab.endswith(kind)])),
+            } for kind in sorted({lab.rsplit(" ", 1)[-1] for lab, _ in failures})},
             "clips": [c for c, _ in curves[name]["success"]],
             "per_clip": {label: {"final": float(norm(y)[-1]), "voc": spearman(y)}
                          for kind in ("success", "failure") for label, y in curves[name][kind]},

@@ -35,6 +35,12 @@ def test_reward_video_comparison(tiny_model, tmp_path):
         assert set(s["per_clip"]) == {"close_05.mp4", "close_05.mp4 truncated", "close_05.mp4 reversed"}
         finals = [c["final"] for c in s["per_clip"].values()]
         assert np.isclose(s["final_success_mean"], s["per_clip"]["close_05.mp4"]["final"]) and max(finals) <= 1.0
+        vocs = {label: c["voc"] for label, c in s["per_clip"].items()}
+        for kind in ("truncated", "reversed"):  # one success against one failure of each kind
+            ahead = vocs["close_05.mp4"] - vocs[f"close_05.mp4 {kind}"]
+            assert s["by_failure_kind"][kind]["auroc_voc"] == (1.0 if ahead > 0 else 0.0 if ahead < 0 else 0.5)
+        assert np.isclose(s["auroc_voc"], np.mean([s["by_failure_kind"][k]["auroc_voc"] for k in ("truncated",
+                                                                                                 "reversed")]))
     assert (tmp_path / "out" / "reward_video.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "out" / "reward_video.json").read_text())
     assert np.isclose(saved["VIP"]["voc_success_mean"], summary["VIP"]["voc_success_mean"])
