@@ -165,26 +165,26 @@ def main(argv=None) -> dict:
             ax.set_xlabel("normalised time")
             ax.set_ylabel("normalised reward")
             ax.set_ylim(-0.05, 1.05)
+        scores = {label: (float(norm(y)[-1]), spearman(y))  # (final normalised reward, VOC)
+                  for kind in ("success", "failure") for label, y in curves[name][kind]}
+        succ_final, succ_voc = np.array([scores[c] for c, _ in curves[name]["success"]]).T
+
+        def separation(labels, succ_final=succ_final, succ_voc=succ_voc, scores=scores) -> dict:
+            """AUROC of the successes vs these failures by final reward (1.0 = every success ends
+            higher) and by value-order correlation (1.0 = every success rises more)."""
+            final, voc = np.array([scores[label] for label in labels]).T
+            return {"auroc_final": auroc(succ_final, final), "auroc_voc": auroc(succ_voc, voc)}
+
+        fail_labels = [label for label, _ in failures]
+        fail_final, fail_voc = np.array([scores[label] for label in fail_labels]).T
         summary[name] = {
-            "final_success_mean": float(np.mean([norm(y)[-1] for _, y in curves[name]["success"]])),
-            "final_failure_mean": float(np.mean([norm(y)[-1] for _, y in curves[name]["failure"]])),
-            "voc_success_mean": float(np.mean([spearman(y) for _, y in curves[name]["success"]])),
-            "voc_failure_mean": float(np.mean([spearman(y) for _, y in curves[name]["failure"]])),
-            # success vs failure clips by their final (normalised) reward: 1.0 = every success ends higher
-            "auroc_final": auroc(np.array([norm(y)[-1] for _, y in curves[name]["success"]]),
-                                 np.array([norm(y)[-1] for _, y in curves[name]["failure"]])),
-            # ... and by their value-order correlation: 1.0 = every success rises more than any failure
-            "auroc_voc": auroc(np.array([spearman(y) for _, y in curves[name]["success"]]),
-                               np.array([spearman(y) for _, y in curves[name]["failure"]])),
-            "by_failure_kind": {kind: {
-                "auroc_final": auroc(np.array([norm(y)[-1] for _, y in curves[name]["success"]]),
-                                     np.array([norm(y)[-1] for lab, y in failures if lab.endswith(kind)])),
-                "auroc_voc": auroc(np.array([spearman(y) for _, y in curves[name]["success"]]),
-                                   np.array([spearman(y) for lab, y in failures if lab.endswith(kind)])),
-            } for kind in sorted({lab.rsplit(" ", 1)[-1] for lab, _ in failures})},
+            "final_success_mean": float(succ_final.mean()), "final_failure_mean": float(fail_final.mean()),
+            "voc_success_mean": float(succ_voc.mean()), "voc_failure_mean": float(fail_voc.mean()),
+            **separation(fail_labels),
+            "by_failure_kind": {kind: separation([label for label in fail_labels if label.endswith(f" {kind}")])
+                                for kind in sorted({label.rsplit(" ", 1)[-1] for label in fail_labels})},
             "clips": [c for c, _ in curves[name]["success"]],
-            "per_clip": {label: {"final": float(norm(y)[-1]), "voc": spearman(y)}
-                         for kind in ("success", "failure") for label, y in curves[name][kind]},
+            "per_clip": {label: {"final": final, "voc": voc} for label, (final, voc) in scores.items()},
         }
     fig.tight_layout()
     args.out.mkdir(parents=True, exist_ok=True)
