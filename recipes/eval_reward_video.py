@@ -45,31 +45,45 @@ class Args:
 FAILURE_COLOURS = {"truncated": "tab:orange", "reversed": "tab:red", "mismatched": "tab:purple"}
 
 
-def stdr_curve(reward, frames: np.ndarray) -> np.ndarray:
+def stdr_features(reward, frames: np.ndarray, batch: int = 64):
+    """The clip's frozen-trunk features, encoded once in batches (every curve of the clip reuses them)."""
+    import torch
+
+    return torch.cat([reward.encode(frames[i : i + batch]) for i in range(0, len(frames), batch)])
+
+
+def stdr_curve(reward, feats) -> np.ndarray:
+    """Reward per frame through the online API (window history included), from encoded features."""
     reward.reset()
-    reward.prime([0], frames[:1])
-    return np.array([reward(f[None])[0] for f in frames])
+    reward.prime_features([0], feats[:1])
+    return np.array([reward.score_features(f[None])[0] for f in feats])
 
 
-def goal_curve(reward, frames: np.ndarray) -> np.ndarray:
-    """VIP: the value -||φ(o) - φ(g)||; LIV: cos(φ(o), φ(g))."""
+def goal_embeddings(reward, frames: np.ndarray, batch: int = 16):
+    """φ(o) of every frame of the clip, once (VIP/LIV score frames independently)."""
+    import torch
+
+    return torch.cat([reward.model.embed(frames[i : i + batch]) for i in range(0, len(frames), batch)])
+
+
+def goal_curve(reward, emb, goal=None) -> np.ndarray:
+    """VIP: the value -||φ(o) - φ(g)||; LIV: cos(φ(o), φ(g)). Each frame is scored on its own."""
     import torch
 
     m = reward.model
-    emb = torch.cat([m.embed(frames[i : i + 16]) for i in range(0, len(frames), 16)])
+    g = m.goal if goal is None else goal
     if m.config.method == "vip":
-        return (-torch.linalg.norm(emb - m.goal[None], dim=-1)).numpy()
-    return torch.nn.functional.cosine_similarity(emb, m.goal[None], dim=-1).numpy()
+        return (-torch.linalg.norm(emb - g[None], dim=-1)).numpy()
+    return torch.nn.functional.cosine_similarity(emb, g[None], dim=-1).numpy()
 
 
-def text_goal_curve(reward, frames: np.ndarray, instruction: str) -> np.ndarray:
+def text_goal(reward, instruction: str):
+    """LIV's goal embedding of a task text."""
     import torch
 
     m = reward.model
     with torch.no_grad():
-        g = m.head(m.encoder.encode_text([instruction]))[0]
-    emb = torch.cat([m.embed(frames[i : i + 16]) for i in range(0, len(frames), 16)])
-    return torch.nn.functional.cosine_similarity(emb, g[None], dim=-1).numpy()
+        return m.head(m.encoder.encode_text([instruction]))[0]
 
 
 def spearman(y: np.ndarray) -> float:
@@ -123,17 +137,27 @@ def main(argv=None) -> dict:
     for clip in clips:
         if per_clip:
             methods["STDR"] = STDRReward.from_pretrained(per_clip[clip.path.name], device=args.device)
+        decoded: dict[int, np.ndarray] = {}  # input size -> the clip's frames, decoded once per size
         for name, reward in methods.items():
-            frames = decode(clip.path, reward.image_size)
-            score = (lambda f, r=reward: stdr_curve(r, f)) if name == "STDR" else (lambda f, r=reward: goal_curve(r, f))
-            cut = max(2, int(len(frames) * args.truncate))
-            curves[name]["success"].append((clip.path.name, score(frames)))
-            curves[name]["failure"].append((f"{clip.path.name} truncated", score(frames[:cut])))
-            curves[name]["failure"].append((f"{clip.path.name} reversed", score(frames[::-1].copy())))
+            if reward.image_size not in decoded:
+                decoded[reward.image_size] = decode(clip.path, reward.image_size)
+            frames = decoded[reward.image_size]
+            n = len(frames)
+            parts = {"": np.arange(n), " truncated": np.arange(max(2, int(n * args.truncate))),
+                     " reversed": np.arange(n)[::-1].copy()}
+            if name == "STDR":  # the curve depends on the window history: re-run it on the encoded features
+                feats = stdr_features(reward, frames)
+                scored = {suffix: stdr_curve(reward, feats[idx]) for suffix, idx in parts.items()}
+            else:
+                emb = goal_embeddings(reward, frames)
+                per_frame = goal_curve(reward, emb)
+                scored = {suffix: per_frame[idx] for suffix, idx in parts.items()}
+            for suffix, y in scored.items():
+                curves[name]["failure" if suffix else "success"].append((clip.path.name + suffix, y))
             if name == "LIV" and reward.config.goal == "text" and len(clips) > 1:
                 other = next(c for c in clips if c.instruction != clip.instruction)
                 curves[name]["failure"].append((f"{clip.path.name} mismatched",
-                                                text_goal_curve(reward, frames, other.instruction)))
+                                                goal_curve(reward, emb, text_goal(reward, other.instruction))))
     summary = {}
     fig, axes = plt.subplots(len(methods), 2, figsize=(10, 3.2 * len(methods)), squeeze=False)
     for row, name in enumerate(methods):
