@@ -28,7 +28,8 @@ def _add_journal_args(p) -> None:
     """--resume / --overwrite / --no-progress of the journaled converters."""
     group = p.add_mutually_exclusive_group()
     group.add_argument("--resume", action="store_true", help="continue an interrupted conversion")
-    group.add_argument("--overwrite", action="store_true", help="replace an existing output once the new one is done")
+    group.add_argument("--overwrite", action="store_true",
+                       help="replace an existing dataset made by stdr once the new one is done (never other files)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -84,17 +85,22 @@ def _add_convert(sub) -> None:
     which.add_argument("--task", help="one instruction for every clip")
     vid.add_argument("--out", type=Path, required=True)
     vid.add_argument("--camera", default="camera", help="camera name in the dataset")
-    vid.add_argument("--size", type=int, default=None, help="resize + centre-crop to size x size (default: native)")
+    vid.add_argument("--size", type=int, default=None,
+                     help="resize + centre-crop to size x size, 16..1024 (default: the clips' native size)")
     vid.add_argument("--kind", default="expert", help="episode kind of every clip: expert, random or failure")
     vid.add_argument("--min-frames", type=int, default=2, help="shorter clips are an error")
     vid.add_argument("--vcodec", default=None)
-    vid.add_argument("--overwrite", action="store_true")
+    vid.add_argument("--allow-outside-videos", action="store_true",
+                     help="accept index entries outside --videos (absolute paths, '..')")
+    vid.add_argument("--overwrite", action="store_true",
+                     help="replace an existing dataset made by stdr (never other files, never the input)")
 
     lr = sources.add_parser("lerobot", help="copy a local LeRobot dataset (v3.0; v2.1 is converted)")
     lr.add_argument("src", type=Path)
     lr.add_argument("--out", type=Path, required=True)
     lr.add_argument("--kind", default="expert", help="episode kind where the dataset records none")
-    lr.add_argument("--overwrite", action="store_true")
+    lr.add_argument("--overwrite", action="store_true",
+                    help="replace an existing dataset made by stdr (never other files, never the source)")
 
 
 def _run_convert_metaworld(args) -> int:
@@ -155,7 +161,8 @@ def _run_convert_other(args) -> int:
 
         out = convert_videos(args.videos, args.out, index=args.index, task=args.task, camera=args.camera,
                              size=args.size, kind=args.kind, min_frames=args.min_frames,
-                             overwrite=args.overwrite, vcodec=args.vcodec)
+                             overwrite=args.overwrite, vcodec=args.vcodec,
+                             allow_outside=args.allow_outside_videos)
     else:
         from stdr_data.sources.lerobot import copy_lerobot
 
@@ -200,7 +207,12 @@ def _add_annotate(sub) -> None:
     vlm.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
     vlm.add_argument("--retries", type=int, default=3, help="transport retries per request")
     vlm.add_argument("--backoff", type=float, default=1.0, help="first retry delay in seconds (doubles each time)")
-    vlm.add_argument("--cache-dir", type=Path, default=None, help="response cache (default ~/.cache/stdr/vlm)")
+    vlm.add_argument("--cache-dir", type=Path, default=None,
+                     help="cache of validated answers (default ~/.cache/stdr/vlm)")
+    caching = vlm.add_mutually_exclusive_group()
+    caching.add_argument("--no-cache", action="store_true", help="neither read nor write the answer cache")
+    caching.add_argument("--refresh-cache", action="store_true",
+                         help="ask the server again for every answer and store the new ones")
     vlm.add_argument("--device", default="auto", help="transformers backend device")
     cp = ann.add_argument_group("changepoint")
     cp.add_argument("--encoder", default="efficientnet-lite0")
@@ -270,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     except (BackendUnavailable, AnnotationFailed) as e:
-        print(f"stdr-data: error: {e}; no labels were written (answers so far are cached)", file=sys.stderr)
+        print(f"stdr-data: error: {e}; no labels were written (the valid answers so far are cached)",
+              file=sys.stderr)
         return 1
     except ExpertFailed as e:
         print(f"stdr-data: error: {e}; finished episodes are kept (--resume continues)", file=sys.stderr)

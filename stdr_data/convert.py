@@ -114,7 +114,7 @@ def convert_kitchen(config, out: Path, *, episodes: int = 30, negatives: int = 5
         return _convert(lambda: source, settings, kitchen.PLATFORM, kitchen.ROBOT_TYPE, config, out,
                         episodes=source.num_episodes, negatives=0, seed=0, resume=resume, overwrite=overwrite,
                         vcodec=vcodec, progress=progress, background_writer=background_writer, policy_episodes=0,
-                        policy_name=None)
+                        policy_name=None, inputs=(Path(config.dataset),) if Path(config.dataset).exists() else ())
     settings = {"platform": kitchen.PLATFORM, **asdict(config), "cameras": list(config.cameras), "scripted": True}
     return _convert(lambda: kitchen.KitchenScriptedSource(config, policy=policy), settings, kitchen.PLATFORM,
                     kitchen.ROBOT_TYPE, config, out, episodes=episodes, negatives=negatives, seed=seed,
@@ -124,14 +124,16 @@ def convert_kitchen(config, out: Path, *, episodes: int = 30, negatives: int = 5
 
 def _convert(make_source, settings: dict, platform: str, robot_type: str, config, out: Path, *, episodes: int,
              negatives: int, seed: int, resume: bool, overwrite: bool, vcodec: str | None, progress: bool,
-             background_writer: bool, policy_episodes: int, policy_name: str | None) -> Path:
-    """Plan, record (journaled, resumable) and publish a simulator's episodes as a LeRobot dataset."""
+             background_writer: bool, policy_episodes: int, policy_name: str | None,
+             inputs: tuple[Path, ...] = ()) -> Path:
+    """Plan, record (journaled, resumable) and publish a simulator's episodes as a LeRobot dataset
+    (`inputs`: folders it reads, which `out` must not be)."""
     plan = episode_plan(episodes, negatives, policy_episodes)
     settings = {**settings, "episodes": episodes, "negatives": negatives, "seed": seed, "vcodec": vcodec}
     if policy_episodes:
         settings |= {"policy_episodes": policy_episodes, "policy": policy_name}
-    with make_source() as source:  # validates the cameras before anything is written
-        writer = StagedDatasetWriter(out, settings, resume=resume, overwrite=overwrite)
+    with make_source() as source, StagedDatasetWriter(out, settings, resume=resume, overwrite=overwrite,
+                                                      inputs=inputs) as writer:  # cameras are validated first
         if writer.already_complete:
             print(f"{writer.out} is already complete with these settings; nothing to do.")
             return writer.out
@@ -146,12 +148,12 @@ def _convert(make_source, settings: dict, platform: str, robot_type: str, config
         with AppenderProcess(appender, background=background_writer) as dataset:
             _record_episodes(source, writer, dataset, plan, seed, progress)
             dataset.finalize()
-    records = writer.completed()
-    missing = [name for name, _, _ in plan if name not in records]
-    if missing:
-        raise RuntimeError(f"cannot publish {writer.out}: episodes not recorded: {missing[:10]}")
-    return writer.publish({name: records[name] for name, _, _ in plan},
-                          finish=_finish(source.spec, source.fps, source_meta))
+        records = writer.completed()
+        missing = [name for name, _, _ in plan if name not in records]
+        if missing:
+            raise RuntimeError(f"cannot publish {writer.out}: episodes not recorded: {missing[:10]}")
+        return writer.publish({name: records[name] for name, _, _ in plan},
+                              finish=_finish(source.spec, source.fps, source_meta))
 
 
 def _record_episodes(source, writer: StagedDatasetWriter, dataset: AppenderProcess,

@@ -12,7 +12,13 @@ Only once `dataset/` is finalized and has its episode columns and metadata is it
 output path, so an interrupted run (Ctrl-C, crash) never leaves a dataset that loads as complete.
 `--resume` keeps the journal, rebuilds `dataset/` from it (a LeRobot dataset that was not finalized
 cannot be appended to) and simulates only the missing episodes. An existing output is never
-replaced unless asked, and then only once its replacement is complete.
+replaced unless asked, then only once its replacement is complete, and only if it is a dataset this
+toolkit made (its `meta/stdr.json`) and not an input of the same command: `--overwrite` never
+deletes a folder of someone's files.
+
+One run at a time per output: `output_lock` holds an exclusive `fcntl.flock` on `.<name>.lock` next
+to the output for the life of the run (the kernel drops it when the process dies, so a lock left by
+a killed run is simply taken over); a second run is refused with the holder's PID.
 
 Writing runs in a background process by default (`AppenderProcess`), overlapping LeRobot's
 per-episode video encoding and statistics with the simulation of the next episode.
@@ -20,9 +26,11 @@ per-episode video encoding and statistics with the simulation of the next episod
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -55,14 +63,102 @@ class OutputExistsError(FileExistsError):
     pass
 
 
+class OutputInUseError(OutputExistsError):
+    """Another live process holds the output's lock."""
+
+
+class OutputLock:
+    """An exclusive lock on `.<name>.lock` beside `path`, holding the owner's PID (flock: released
+    by the kernel when the holder dies, so a stale lock file from a killed run is taken over)."""
+
+    def __init__(self, path: Path, what: str = "conversion") -> None:
+        import fcntl
+
+        self._fd: int | None = None
+        path = Path(path).resolve()
+        self.file = path.parent / f".{path.name}.lock"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.file, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise OutputInUseError(f"{path} is in use by PID {holder} (another {what} is writing it; "
+                                   f"lock {self.file}): wait for it to finish") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, 0)
+            os.close(self._fd)  # closing the descriptor drops the flock
+            self._fd = None
+
+    def __enter__(self) -> OutputLock:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def __del__(self) -> None:
+        self.release()
+
+
+def is_stdr_dataset(path: Path) -> bool:
+    """A dataset this toolkit wrote (LeRobot's meta/info.json and our meta/stdr.json)."""
+    return (Path(path) / "meta" / "info.json").is_file() and (Path(path) / "meta" / C.STDR_META_FILE).is_file()
+
+
+def check_not_input(out: Path, inputs: list[Path], flag: str = "--out") -> None:
+    """Refuse an output that is, or contains, an input of the same command."""
+    out = Path(out).resolve()
+    for src in inputs:
+        src = Path(src).resolve()
+        if src == out or out in src.parents:
+            raise ValueError(f"{flag} {out} is {'an input' if src == out else 'a folder holding the input'} "
+                             f"{src} of this command: choose another {flag}")
+
+
+def check_replaceable(out: Path, marker: str = f"meta/{C.STDR_META_FILE}", what: str = "dataset") -> None:
+    """`--overwrite` replaces only what this toolkit made (its `marker` file), never other files."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not (out / marker).is_file():
+        raise OutputExistsError(f"{out} exists and is not a {what} made by stdr (no {marker}): refusing to replace "
+                                "it; remove it yourself or choose another output")
+
+
 class StagedDatasetWriter:
     """Owns the staging area of one conversion: the plan, the episode journal, the atomic publish."""
 
     def __init__(self, out: Path, plan: dict, *, resume: bool = False, overwrite: bool = False,
-                 resumable: bool = True) -> None:
-        """`resumable=False`: the conversion keeps no journal, so a stale staging area is just removed."""
+                 resumable: bool = True, inputs: tuple[Path, ...] = ()) -> None:
+        """`resumable=False`: the conversion keeps no journal, so a stale staging area is just removed.
+        `inputs`: what the command reads (never replaced). The output's lock is held until `publish`
+        or `close`."""
         if resume and overwrite:
             raise ValueError("--resume and --overwrite exclude each other")
+        check_not_input(out, list(inputs))
+        self.lock = OutputLock(out)
+        try:
+            self._open(Path(out), plan, resume=resume, overwrite=overwrite, resumable=resumable)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def close(self) -> None:
+        """Release the output's lock (the staging area stays for --resume)."""
+        self.lock.release()
+
+    def __enter__(self) -> StagedDatasetWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _open(self, out: Path, plan: dict, *, resume: bool, overwrite: bool, resumable: bool) -> None:
         self.out = Path(out).resolve()
         self.staging = self.out.parent / f".{self.out.name}.partial"
         self.journal_dir = self.staging / "episodes"
@@ -72,15 +168,23 @@ class StagedDatasetWriter:
 
         if self.out.exists() and not self.out.is_dir():
             raise OutputExistsError(f"{self.out} exists and is not a directory")
+        if overwrite:
+            check_replaceable(self.out)
         if resume and self.staging.exists():
             plan_file = self.staging / "plan.json"
-            old = read_json(plan_file) if plan_file.exists() else {}
+            if not plan_file.exists():
+                raise ValueError(f"cannot resume {self.staging}: it has no plan.json (its run stopped before "
+                                 "recording anything); rerun with --overwrite to start over")
+            old = read_json(plan_file)
             if diff := _plan_diff(old, self.plan):
                 raise ValueError(f"cannot resume {self.staging}: it was started with other settings "
                                  f"({'; '.join(diff)}); rerun with those settings or use --overwrite")
-        elif resume and self.out.exists():
+        elif resume and self.out.exists() and any(self.out.iterdir()):
             meta = self.out / "meta" / C.STDR_META_FILE
-            old = read_json(meta).get("plan", {}) if meta.exists() else {}
+            if not is_stdr_dataset(self.out):
+                raise OutputExistsError(f"cannot resume into {self.out}: it is not a dataset made by stdr (no "
+                                        f"meta/{C.STDR_META_FILE}) and no conversion is staged for it")
+            old = read_json(meta).get("plan", {})
             if diff := _plan_diff(old, self.plan):
                 raise OutputExistsError(f"{self.out} is a complete dataset made with other settings "
                                         f"({'; '.join(diff)}); use --overwrite to replace it")
@@ -90,6 +194,9 @@ class StagedDatasetWriter:
             raise OutputExistsError(f"an interrupted conversion is staged at {self.staging}: pass --resume to "
                                     "continue it or --overwrite to start over")
         elif self.out.exists() and any(self.out.iterdir()) and not overwrite:
+            if not is_stdr_dataset(self.out):
+                raise OutputExistsError(f"{self.out} already exists and is not a dataset made by stdr: choose "
+                                        "another output (it is never replaced)")
             raise OutputExistsError(f"{self.out} already exists: pass --overwrite to replace it (the old one is "
                                     "kept until the new one is complete) or --resume to continue a conversion")
         if not resume and self.staging.exists():
@@ -131,7 +238,13 @@ class StagedDatasetWriter:
         os.replace(self.dataset_dir, self.out)
         shutil.rmtree(old, ignore_errors=True)
         shutil.rmtree(self.staging, ignore_errors=True)
+        self.close()
         return self.out
+
+    def abort(self) -> None:
+        """A conversion without a journal failed: drop its staging area, release the lock."""
+        shutil.rmtree(self.staging, ignore_errors=True)
+        self.close()
 
 
 class LeRobotAppender:
@@ -161,13 +274,28 @@ class LeRobotAppender:
 _APPENDER: LeRobotAppender | None = None
 
 
-def _worker_init(kwargs: dict) -> None:
+def _exit_with_parent(parent: int, interval: float = 0.5) -> None:
+    """Exit this process as soon as `parent` is gone (kill -9 and the OOM killer leave no time to
+    stop a worker, and a re-parented writer would keep its memory and the dataset's files)."""
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(interval)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _worker_init(kwargs: dict, parent: int | None = None) -> None:
     """Runs in the writer process: one thread for torch/OpenMP, so the renderer keeps its core.
     Ctrl-C in a terminal reaches the whole process group: the parent handles it and stops this
-    worker cleanly, so the worker itself ignores it."""
+    worker cleanly, so the worker itself ignores it. It exits when its parent dies."""
     global _APPENDER
     import signal
 
+    if parent is not None:
+        _exit_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, "1")
@@ -207,7 +335,7 @@ class AppenderProcess:
             from concurrent.futures import ProcessPoolExecutor
 
             self._pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"),
-                                             initializer=_worker_init, initargs=(appender_kwargs,))
+                                             initializer=_worker_init, initargs=(appender_kwargs, os.getpid()))
             self._pending.append(self._pool.submit(int))  # start the worker (imports LeRobot) right away
         else:
             self._inline = LeRobotAppender(**appender_kwargs)

@@ -134,7 +134,8 @@ def test_answers_that_never_validate_fail_the_episode_and_write_nothing(button_c
     before = (button_copy / "meta" / "info.json").read_text()
     with S.ScriptedVLM(default=S.text("I cannot see any robot.")) as server:
         assert _annotate(button_copy, server, tmp_path, "--k", "2", "--max-tries", "3") == 1
-        assert len(server.requests) == 6  # 2 experts x 3 tries: every answer is cached for a re-run
+        assert len(server.requests) == 6  # 2 experts x 3 tries
+    assert not list((tmp_path / "cache").glob("*.json")), "rejected answers are never cached"
     err = capsys.readouterr().err
     assert "episode 0: no valid segmentation after 3 tries" in err and "no labels were written" in err
     assert (button_copy / "meta" / "info.json").read_text() == before
@@ -170,7 +171,8 @@ def test_a_crashed_run_resumes_from_the_cache(button_copy, tmp_path):
     # First run: episode 0 is answered, then the server breaks down for good.
     with S.ScriptedVLM(script=[S.valid(2)], default=S.status(500)) as server:
         assert _annotate(button_copy, server, tmp_path, "--k", "2") == 1
-    with S.ScriptedVLM(default=S.valid(2)) as server:
+        port = server.port
+    with S.ScriptedVLM(default=S.valid(2), port=port) as server:  # the same server, back up
         assert _annotate(button_copy, server, tmp_path, "--k", "2") == 0
         assert len(server.requests) == 1, "only the episode that was not answered is asked again"
 

@@ -140,7 +140,8 @@ def test_existing_output_is_refused(tmp_path, capsys):
     out.mkdir()
     (out / "precious.txt").write_text("keep me")
     assert cli_main(["convert", "metaworld", "--task", TASK, "--out", str(out), "--no-progress"]) == 2
-    assert "--overwrite" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "not a dataset made by stdr" in err and "--overwrite" not in err, "never suggest deleting someone's files"
     assert (out / "precious.txt").read_text() == "keep me"
 
 

@@ -49,7 +49,8 @@ class ScriptedVLM:
     """Each request is answered by the next scripted behaviour; once they run out, by `default`."""
 
     def __init__(self, script: list[Behaviour] | None = None, default: Behaviour | None = None,
-                 hang_seconds: float = 2.0) -> None:
+                 hang_seconds: float = 2.0, port: int = 0) -> None:
+        """`port`: 0 for any free one; a previous server's port to stand in for it at the same URL."""
         self.script = list(script or [])
         self.default = default or valid(2)
         self.hang_seconds = hang_seconds
@@ -89,12 +90,16 @@ class ScriptedVLM:
             def handle_error(self, request, client_address):  # a client that gave up (timeout tests)
                 pass
 
-        self.server = Server(("127.0.0.1", 0), Handler)
+        self.server = Server(("127.0.0.1", port), Handler)
         self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
 
     @property
+    def port(self) -> int:
+        return self.server.server_address[1]
+
+    @property
     def url(self) -> str:
-        return f"http://127.0.0.1:{self.server.server_address[1]}/v1"
+        return f"http://127.0.0.1:{self.port}/v1"
 
     def __enter__(self) -> ScriptedVLM:
         self.thread.start()

@@ -110,7 +110,9 @@ def annotate_dataset(args: Namespace) -> dict:
                                concurrency=args.concurrency)
         backend = make_backend(args)
         try:
-            ann = VLMAnnotator(backend, settings, ResponseCache(args.cache_dir or default_cache_dir()))
+            no_cache, refresh = getattr(args, "no_cache", False), getattr(args, "refresh_cache", False)
+            cache = ResponseCache(None if no_cache else args.cache_dir or default_cache_dir(), read=not refresh)
+            ann = VLMAnnotator(backend, settings, cache)
             requests = [EpisodeRequest(e, frames.length(e), _instruction(root, table.loc[e, "tasks"]),
                                        lambda idx, e=e: frames.fetch(e, idx)) for e in experts]
             labels, vlm_report = ann.annotate(requests)

@@ -6,9 +6,11 @@ wrong; every try is logged with its reason). K is fixed per task by robust aggre
 reference demos (mode of the segment counts, trimmed mean as tie-break); episodes whose count
 differs are re-queried with K fixed, and if the model still disagrees after the last try, its last
 well-formed answer is reconciled to K (shortest adjacent segments merged / longest split at its
-middle) and the episode is reported as reconciled. Responses are cached on disk, keyed by the
-episode's frames, the frame indices, the prompt and the model, so a re-run costs nothing and a
-crashed run resumes where it stopped.
+middle) and the episode is reported as reconciled. Answers that validated are cached on disk,
+keyed by the episode's frames, the frame indices, the prompt, the model and the server, so a re-run
+costs nothing and a crashed run resumes where it stopped; rejected answers are never cached (they
+stay in the log and the report), so a fixed server is asked again. `--refresh-cache` asks again
+anyway (and stores the new answers), `--no-cache` neither reads nor writes the cache.
 """
 
 from __future__ import annotations
@@ -67,9 +69,13 @@ class EpisodeResult:
 class ResponseCache:
     """One JSON file per answer, named by the hash of everything that determines it."""
 
-    def __init__(self, directory: Path) -> None:
-        self.dir = Path(directory)
-        self.dir.mkdir(parents=True, exist_ok=True)
+    def __init__(self, directory: Path | None, *, read: bool = True, write: bool = True) -> None:
+        """`read=False`: every answer is asked again (--refresh-cache); `write=False` too: nothing
+        is stored (--no-cache)."""
+        self.dir = Path(directory) if directory is not None else None
+        self.read, self.write = read and self.dir is not None, write and self.dir is not None
+        if self.write:
+            self.dir.mkdir(parents=True, exist_ok=True)
         self.hits = self.misses = 0
 
     @staticmethod
@@ -81,14 +87,17 @@ class ResponseCache:
         return h.hexdigest()
 
     def get(self, key: str) -> str | None:
-        path = self.dir / f"{key}.json"
-        if path.exists():
+        path = self.dir / f"{key}.json" if self.read else None
+        if path is not None and path.exists():
             self.hits += 1
             return json.loads(path.read_text())["answer"]
         self.misses += 1
         return None
 
     def put(self, key: str, answer: str, meta: dict) -> None:
+        """Store an answer that validated (rejected ones are never stored)."""
+        if not self.write:
+            return
         path = self.dir / f"{key}.json"
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps({"answer": answer, **meta}))
@@ -107,6 +116,8 @@ class VLMAnnotator:
         self.settings = settings
         self.cache = cache
         self._frames: dict[int, tuple[list[int], list[np.ndarray], str]] = {}
+        # the server is part of an answer's identity: the same model name elsewhere is another model
+        self._server = str(getattr(backend, "url", None) or type(backend).__name__)
 
     def info(self) -> dict:
         return {"annotator": self.name, "model": self.backend.model, "prompt_version": PROMPT_VERSION,
@@ -135,21 +146,26 @@ class VLMAnnotator:
         for attempt in range(1, self.settings.max_tries + 1):
             text_parts = [json.dumps(m["content"] if isinstance(m["content"], str) else
                                      [p for p in m["content"] if p["type"] == "text"]) for m in messages]
-            key = self.cache.key(PROMPT_VERSION, self.backend.model, content, json.dumps(indices), *text_parts)
+            key = self.cache.key(PROMPT_VERSION, self.backend.model, self._server, content, json.dumps(indices),
+                                 *text_parts)
             answer = self.cache.get(key)
+            cached = answer is not None
             if answer is None:
                 answer = self.backend.complete(messages)
-                self.cache.put(key, answer, {"episode": req.episode, "model": self.backend.model, "k": k})
             try:
                 segs = parse_segments(answer, req.num_frames, indices)
                 well_formed = segs
                 if k is not None and len(segs) != k:
                     raise AnswerError(f"wrong number of stages: expected {k}, got {len(segs)}")
+                if not cached:
+                    self.cache.put(key, answer, {"episode": req.episode, "model": self.backend.model,
+                                                 "server": self._server, "k": k})
                 return EpisodeResult(req.episode, segs, attempt, reasons)
             except AnswerError as e:
                 reasons.append(str(e))
-                log.warning("episode %d, try %d/%d: ill-formed answer (%s)%s", req.episode, attempt,
-                            self.settings.max_tries, e, "; re-querying" if attempt < self.settings.max_tries else "")
+                log.warning("episode %d, try %d/%d: ill-formed answer (%s), not cached: %r%s", req.episode, attempt,
+                            self.settings.max_tries, e, answer[:200],
+                            "; re-querying" if attempt < self.settings.max_tries else "")
                 messages = [*messages, {"role": "assistant", "content": answer},
                             {"role": "user", "content": f"That answer is invalid: {e}. Answer again with the "
                                                         "corrected JSON only."}]

@@ -31,7 +31,15 @@ def copy_lerobot(src: Path, out: Path, *, kind: str = "expert", overwrite: bool 
     if kind not in C.EPISODE_KINDS:
         raise ValueError(f"--kind must be one of {', '.join(C.EPISODE_KINDS)}, got {kind!r}")
     writer = StagedDatasetWriter(out, {"platform": "lerobot", "source": str(src), "kind": kind},
-                                 overwrite=overwrite, resumable=False)
+                                 overwrite=overwrite, resumable=False, inputs=(src,))
+    try:
+        return _copy(src, writer, version, kind)
+    except BaseException:
+        writer.abort()
+        raise
+
+
+def _copy(src: Path, writer: StagedDatasetWriter, version: str, kind: str) -> Path:
     shutil.copytree(src, writer.dataset_dir)
     if version == "v2.1":
         from lerobot.scripts.convert_dataset_v21_to_v30 import convert_dataset

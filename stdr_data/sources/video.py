@@ -10,6 +10,8 @@ with different frame rates are errors that name the file. Frames can be resized 
 from __future__ import annotations
 
 import json
+import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +21,7 @@ from stdr_data import contract as C
 from stdr_data.episode_columns import write_episode_columns
 from stdr_data.writer import StagedDatasetWriter, write_json_atomic
 
+log = logging.getLogger(__name__)
 VIDEO_SUFFIXES = (".mp4", ".webm", ".mov", ".mkv", ".avi")
 
 
@@ -78,25 +81,74 @@ def decode(path: Path, size: int | None = None) -> np.ndarray:
     return np.stack(frames)
 
 
-def find_clips(videos: Path, index: Path | None, task: str | None, min_frames: int = 2) -> list[Clip]:
+def _read_index(index: Path) -> list[dict]:
+    """The index's entries, each checked: a JSON list of objects with a non-empty string "file"
+    and "instruction"; a clip listed twice is an error. Errors name the file and the entry."""
+    index = Path(index)
+    if not index.is_file():
+        raise FileNotFoundError(f"--index {index}: no such file")
+    try:
+        entries = json.loads(index.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"--index {index} is not JSON ({e}): expected a list of "
+                         '{"file": ..., "instruction": ...}') from None
+    if not isinstance(entries, list):
+        raise ValueError(f"--index {index}: expected a JSON list of objects with 'file' and 'instruction', "
+                         f"got a {type(entries).__name__}")
+    if not entries:
+        raise ValueError(f"--index {index} lists no clips (an empty list)")
+    seen: dict[str, int] = {}
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict):
+            raise ValueError(f"--index {index}: entry {i} is a {type(e).__name__}, expected an object with "
+                             "'file' and 'instruction'")
+        for key in ("file", "instruction"):
+            if not isinstance(e.get(key), str) or not e[key].strip():
+                raise ValueError(f"--index {index}: entry {i} ({json.dumps(e)[:120]}): {key!r} must be a non-empty "
+                                 f"string, got {e.get(key)!r}")
+        norm = os.path.normpath(e["file"])
+        if norm in seen:
+            raise ValueError(f"--index {index}: {e['file']!r} is listed twice (entries {seen[norm]} and {i})")
+        seen[norm] = i
+    return entries
+
+
+def _inside(videos: Path, file: str, index: Path, allow_outside: bool) -> Path:
+    """`videos / file`, refused when `file` leaves the folder (absolute or `..`) unless allowed."""
+    norm = os.path.normpath(file)
+    if not allow_outside and (os.path.isabs(norm) or norm == ".." or norm.startswith(".." + os.sep)):
+        raise ValueError(f"--index {index}: {file!r} is outside --videos {videos}; move the clip into the folder "
+                         "or pass --allow-outside-videos")
+    return videos / file
+
+
+def find_clips(videos: Path, index: Path | None, task: str | None, min_frames: int = 2,
+               allow_outside: bool = False) -> list[Clip]:
+    """The clips to convert, each probed. `Clip.path` is `videos / file` with `file` as the index
+    gives it (what provenance records)."""
     videos = Path(videos)
     if not videos.is_dir():
-        raise FileNotFoundError(f"{videos} is not a directory of video clips")
+        raise FileNotFoundError(f"--videos {videos} is not a directory of video clips")
     if (index is None) == (task is None):
         raise ValueError("give either --index FILE (an instruction per clip) or --task TEXT (one for all)")
+    if task is not None and not task.strip():
+        raise ValueError("--task must be a non-empty instruction")
     if index is not None:
-        entries = json.loads(Path(index).read_text())
-        if not isinstance(entries, list) or not all(isinstance(e, dict) and "file" in e and "instruction" in e
-                                                    for e in entries):
-            raise ValueError(f"{index}: expected a JSON list of objects with 'file' and 'instruction'")
-        pairs = [(videos / e["file"], e["instruction"]) for e in entries]
-        missing = [str(p) for p, _ in pairs if not p.exists()]
+        entries = _read_index(index)
+        pairs = [(_inside(videos, e["file"], index, allow_outside), e["instruction"]) for e in entries]
+        missing = [str(p) for p, _ in pairs if not p.is_file()]
         if missing:
             raise FileNotFoundError(f"{index} lists clips that do not exist: {', '.join(missing)}")
+        listed = {p.resolve() for p, _ in pairs}
+        unlisted = [p.name for p in sorted(videos.iterdir())
+                    if p.suffix.lower() in VIDEO_SUFFIXES and p.resolve() not in listed]
+        if unlisted:
+            log.warning("%s: %d clip(s) in %s are not in the index and are left out: %s", index, len(unlisted),
+                        videos, ", ".join(unlisted[:10]))
     else:
         pairs = [(p, task) for p in sorted(videos.iterdir()) if p.suffix.lower() in VIDEO_SUFFIXES]
     if not pairs:
-        raise ValueError(f"{videos}: no video clips ({', '.join(VIDEO_SUFFIXES)})")
+        raise ValueError(f"--videos {videos}: no video clips ({', '.join(VIDEO_SUFFIXES)})")
     clips = []
     for path, instruction in pairs:
         n, fps, h, w = _probe(path)
@@ -114,42 +166,76 @@ def find_clips(videos: Path, index: Path | None, task: str | None, min_frames: i
 
 def convert_videos(videos: Path, out: Path, *, index: Path | None = None, task: str | None = None,
                    camera: str = "camera", size: int | None = None, kind: str = "expert", min_frames: int = 2,
-                   overwrite: bool = False, vcodec: str | None = None) -> Path:
+                   overwrite: bool = False, vcodec: str | None = None, allow_outside: bool = False) -> Path:
+    """`size`: None keeps the clips' native size; otherwise shorter side to `size`, centre-cropped
+    square, within the simulator sources' bounds (`render.check_size`)."""
     from tqdm import tqdm
 
+    from stdr_data.render import check_size
     from stdr_data.writer import LeRobotAppender
 
     if kind not in C.EPISODE_KINDS:
         raise ValueError(f"--kind must be one of {', '.join(C.EPISODE_KINDS)}, got {kind!r}")
-    clips = find_clips(videos, index, task, min_frames)
+    if size is not None:
+        try:
+            check_size(size)
+        except ValueError as e:
+            raise ValueError(f"--size: {e} (leave it out for the clips' native size)") from None
+    if min_frames < 1:
+        raise ValueError(f"--min-frames must be >= 1, got {min_frames}")
+    clips = find_clips(videos, index, task, min_frames, allow_outside)
+    if size is not None:
+        small = [c for c in clips if min(c.height, c.width) < size]
+        if small:
+            worst = min(small, key=lambda c: min(c.height, c.width))
+            log.warning("--size %d upscales %d clip(s) (%s is %dx%d: %.1fx more pixels); the frames gain no detail",
+                        size, len(small), worst.path.name, worst.width, worst.height,
+                        size * size / (min(worst.height, worst.width) ** 2))
     shapes = {(size, size) if size else (c.height, c.width) for c in clips}
     if len(shapes) != 1:
         raise ValueError(f"clips have different sizes {sorted(shapes)}: pass --size to make them square")
     (h, w), fps = shapes.pop(), round(clips[0].fps)
     plan = {"platform": "video", "videos": str(Path(videos).resolve()), "index": str(index) if index else None,
             "task": task, "camera": camera, "size": size, "kind": kind, "vcodec": vcodec}
-    writer = StagedDatasetWriter(out, plan, overwrite=overwrite, resumable=False)
+    inputs = (Path(videos), *((Path(index),) if index else ()), *(c.path for c in clips))
+    writer = StagedDatasetWriter(out, plan, overwrite=overwrite, resumable=False, inputs=inputs)
+    try:
+        return _write_clips(writer, clips, out, camera, size, kind, task, h, w, fps, vcodec, Path(videos), tqdm,
+                            LeRobotAppender)
+    except BaseException:
+        writer.abort()  # nothing to resume from: no half-written staging area is left behind
+        raise
+
+
+def _write_clips(writer, clips, out, camera, size, kind, task, h, w, fps, vcodec, videos, tqdm, appender_cls):
     features = {C.image_key(camera): {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]}}
-    appender = LeRobotAppender(writer.dataset_dir, f"stdr/{Path(out).name}", fps, features, "unknown", vcodec)
-    for clip in tqdm(clips, desc="clips", unit="clip"):
-        for img in decode(clip.path, size):
-            appender.dataset.add_frame({C.image_key(camera): img, "task": clip.instruction})
-        appender.dataset.save_episode()
-    appender.finalize()
+    appender = appender_cls(writer.dataset_dir, f"stdr/{Path(out).name}", fps, features, "unknown", vcodec)
+    try:
+        for clip in tqdm(clips, desc="clips", unit="clip"):
+            for img in decode(clip.path, size):
+                appender.dataset.add_frame({C.image_key(camera): img, "task": clip.instruction})
+            appender.dataset.save_episode()
+    finally:
+        # also on failure: LeRobot's writers flush when collected, which would re-create the
+        # staging area the caller is about to remove
+        appender.finalize()
+    # provenance: each clip as the index gave it (relative to --videos, or absolute when allowed outside)
+    given = [str(c.path.relative_to(videos)) if c.path.is_relative_to(videos) else str(c.path) for c in clips]
 
     def finish(root: Path, records: dict) -> None:
         cols = {C.EPISODE_KIND: {}, C.EPISODE_SUCCESS: {}, C.EPISODE_SEED: {}, C.EPISODE_RETRIES: {}, "stdr/source": {}}
-        for i, clip in enumerate(clips):
+        for i, _ in enumerate(clips):
             cols[C.EPISODE_KIND][i] = kind
             cols[C.EPISODE_SUCCESS][i] = kind == "expert"
             cols[C.EPISODE_SEED][i] = -1
             cols[C.EPISODE_RETRIES][i] = 0
-            cols["stdr/source"][i] = clip.path.name
+            cols["stdr/source"][i] = given[i]
         write_episode_columns(root, cols)
         write_json_atomic(root / "meta" / C.STDR_META_FILE, {
             "platform": "video", "task": Path(out).name, "instruction": clips[0].instruction if task else None,
             "cameras": [camera], "image_size": [h, w], "fps": fps, "robot_type": "unknown",
-            "clips": [{"file": c.path.name, "instruction": c.instruction, "frames": c.frames} for c in clips],
+            "clips": [{"file": g, "instruction": c.instruction, "frames": c.frames} for g, c in zip(given, clips,
+                                                                                                strict=True)],
         })
 
     return writer.publish({}, finish)

@@ -1,0 +1,316 @@
+"""A careless or hostile user (issue 16): nothing they do may delete their files or hide a wrong
+result. Real files, real processes, real LeRobot datasets at tiny sizes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stdr_data import contract as C
+from stdr_data.cli import main as cli_main
+from stdr_data.episode_columns import read_episode_table
+
+TASK = "button-press-v3"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+def _convert_cmd(out: Path, *extra: str, episodes: int = 1) -> list[str]:
+    return [sys.executable, "-m", "stdr_data.cli", "convert", "metaworld", "--task", TASK, "--episodes",
+            str(episodes), "--negatives", "0", "--size", "32", "--negative-length", "10", "--out", str(out),
+            "--no-progress", *extra]
+
+
+def _wait_for(cond, proc: subprocess.Popen, what: str, timeout: float = 120) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"never saw {what} (process exited {proc.poll()})")
+
+
+def write_clip(path: Path, frames: int = 6, size: tuple[int, int] = (48, 64), fps: int = 10, seed: int = 0) -> Path:
+    """A tiny real H.264 clip (PyAV), for the video source."""
+    import av
+
+    rng = np.random.default_rng(seed)
+    h, w = size
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=fps)
+        s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        for _ in range(frames):
+            img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+            c.mux(s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")))
+        c.mux(s.encode())
+    return path
+
+
+@pytest.fixture()
+def clips(tmp_path) -> Path:
+    folder = tmp_path / "clips"
+    folder.mkdir()
+    for i in range(2):
+        write_clip(folder / f"clip_{i}.mp4", seed=i)
+    return folder
+
+
+def _video(folder: Path, out: Path, *extra: str) -> int:
+    return cli_main(["convert", "video", "--videos", str(folder), "--out", str(out), *extra])
+
+
+# -- 1. --overwrite replaces only what this toolkit made --------------------------------------------
+def test_overwrite_refuses_a_folder_it_did_not_make(tmp_path, capsys, clips):
+    p = tmp_path / "p"
+    p.mkdir()
+    (p / "thesis.txt").write_text("four years")
+    assert cli_main(["convert", "metaworld", "--task", TASK, "--episodes", "1", "--negatives", "0", "--size", "32",
+                     "--out", str(p), "--overwrite", "--no-progress", "--inline-writer"]) == 2
+    err = capsys.readouterr().err
+    assert "not a dataset made by stdr" in err and str(p) in err
+    assert (p / "thesis.txt").read_text() == "four years"
+    # without --overwrite the refusal does not suggest it
+    assert cli_main(["convert", "metaworld", "--task", TASK, "--out", str(p), "--no-progress"]) == 2
+    assert "--overwrite" not in capsys.readouterr().err.split("error:")[1]
+
+    # the input of the same command is never replaced, even when asked to
+    before = sorted(x.name for x in clips.iterdir())
+    assert _video(clips, clips, "--task", "t", "--overwrite") == 2
+    assert "input" in capsys.readouterr().err
+    assert sorted(x.name for x in clips.iterdir()) == before
+    assert _video(clips, clips.parent, "--task", "t", "--overwrite") == 2  # a folder holding the input
+    assert sorted(x.name for x in clips.iterdir()) == before
+
+    # a dataset stdr made is replaced when asked
+    out = tmp_path / "ds"
+    assert _video(clips, out, "--task", "t") == 0
+    assert _video(clips, out, "--task", "t", "--overwrite", "--size", "32") == 0
+    assert json.loads((out / "meta" / "info.json").read_text())["features"][C.image_key("camera")]["shape"][:2] \
+        == [32, 32]
+
+
+# -- 2. one run per output ---------------------------------------------------------------------------
+def test_a_second_run_on_the_same_output_is_refused_while_the_first_runs(tmp_path):
+    out = tmp_path / "ds"
+    lock = tmp_path / ".ds.lock"
+    first = subprocess.Popen(_convert_cmd(out, episodes=2), env=_env(), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(lambda: lock.exists() and lock.read_text().strip() == str(first.pid), first, "the first run's lock")
+        for extra in ([], ["--overwrite"], ["--resume"]):
+            second = subprocess.run(_convert_cmd(out, *extra, episodes=2), env=_env(), capture_output=True, text=True,
+                                    timeout=300)
+            assert second.returncode == 2, second.stderr
+            assert f"in use by PID {first.pid}" in second.stderr, second.stderr
+            assert "Traceback" not in second.stderr
+        _, err = first.communicate(timeout=300)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 0, err
+    assert len(read_episode_table(out)) == 2
+
+
+def test_a_staging_folder_without_a_plan_gets_one_clear_advice(tmp_path, capsys):
+    out = tmp_path / "ds"
+    (tmp_path / ".ds.partial").mkdir()
+    assert cli_main(["convert", "metaworld", "--task", TASK, "--size", "32", "--out", str(out), "--resume",
+                     "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "no plan.json" in err and "--overwrite" in err and "other settings" not in err
+
+
+def test_resume_into_a_folder_of_other_files_is_refused(tmp_path, capsys):
+    out = tmp_path / "ds"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert cli_main(["convert", "metaworld", "--task", TASK, "--size", "32", "--out", str(out), "--resume",
+                     "--no-progress"]) == 2
+    assert "not a dataset made by stdr" in capsys.readouterr().err
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+# -- 11. the background writer dies with its parent; 2. its stale lock is taken over ---------------------
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _is_writer(pid: int) -> bool:
+    try:
+        return b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
+
+
+def test_kill_9_of_a_conversion_takes_its_writer_along_and_resume_takes_over_the_lock(tmp_path):
+    out = tmp_path / "ds"
+    proc = subprocess.Popen(_convert_cmd(out, episodes=6), env=_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        _wait_for(lambda: any(_is_writer(c) for c in _children(proc.pid)), proc, "the background writer")
+        writers = [c for c in _children(proc.pid) if _is_writer(c)]
+        os.kill(proc.pid, signal.SIGKILL)  # what the OOM killer sends: no handler runs
+        proc.wait(timeout=30)
+        deadline = time.time() + 60
+        while time.time() < deadline and any(_alive(w) for w in writers):
+            time.sleep(0.1)
+        assert not any(_alive(w) for w in writers), "the writer outlived its parent"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    lock = tmp_path / ".ds.lock"
+    assert lock.exists() and lock.read_text().strip() == str(proc.pid), "a stale lock is left, as after a crash"
+    done = subprocess.run(_convert_cmd(out, "--resume", episodes=6), env=_env(), capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert len(read_episode_table(out)) == 6
+
+
+# -- 7, 8, 9, index problems: the video source ---------------------------------------------------------
+def _index(folder: Path, entries) -> Path:
+    path = folder / "index.json"
+    path.write_text(entries if isinstance(entries, str) else json.dumps(entries))
+    return path
+
+
+def test_index_paths_may_not_leave_the_videos_folder(tmp_path, clips, capsys):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    write_clip(outside / "secret.mp4", seed=5)
+    out = tmp_path / "ds"
+    for file in ("../outside/secret.mp4", str(outside / "secret.mp4")):
+        index = _index(clips, [{"file": "clip_0.mp4", "instruction": "a"}, {"file": file, "instruction": "b"}])
+        assert _video(clips, out, "--index", str(index)) == 2
+        err = capsys.readouterr().err
+        assert "outside --videos" in err and file in err and "--allow-outside-videos" in err
+        assert not out.exists()
+    index = _index(clips, [{"file": "clip_0.mp4", "instruction": "a"},
+                           {"file": "../outside/secret.mp4", "instruction": "b"}])
+    assert _video(clips, out, "--index", str(index), "--allow-outside-videos") == 0
+    table = read_episode_table(out)
+    assert table["stdr/source"].tolist() == ["clip_0.mp4", "../outside/secret.mp4"], "provenance as given"
+    meta = json.loads((out / "meta" / C.STDR_META_FILE).read_text())
+    assert [c["file"] for c in meta["clips"]] == ["clip_0.mp4", "../outside/secret.mp4"]
+
+
+@pytest.mark.parametrize(
+    ("entries", "message"),
+    [
+        ([{"file": "clip_0.mp4", "instruction": 123}], "entry 0"),
+        ([{"file": "clip_0.mp4", "instruction": "a"}, {"file": "clip_1.mp4", "instruction": None}], "entry 1"),
+        ([{"file": 7, "instruction": "a"}], "'file' must be a non-empty string"),
+        (["clip_0.mp4"], "entry 0 is a str"),
+        ({"file": "clip_0.mp4"}, "got a dict"),
+        ([], "lists no clips"),
+        ("[{'file': ", "is not JSON"),
+        ([{"file": "clip_0.mp4", "instruction": "a"}, {"file": "./clip_0.mp4", "instruction": "b"}], "listed twice"),
+    ],
+)
+def test_bad_index_is_one_clear_error_before_staging(tmp_path, clips, capsys, entries, message):
+    index = _index(clips, entries)
+    out = tmp_path / "ds"
+    assert _video(clips, out, "--index", str(index)) == 2
+    err = capsys.readouterr().err
+    assert message in err and str(index) in err and "Traceback" not in err
+    assert not out.exists() and not (tmp_path / ".ds.partial").exists()
+
+
+def test_clips_left_out_of_the_index_are_reported(tmp_path, clips, caplog):
+    index = _index(clips, [{"file": "clip_0.mp4", "instruction": "a"}])
+    with caplog.at_level("WARNING"):
+        assert _video(clips, tmp_path / "ds", "--index", str(index)) == 0
+    assert "clip_1.mp4" in caplog.text and "not in the index" in caplog.text
+
+
+@pytest.mark.parametrize("size", ["0", "-5", "4096"])
+def test_video_size_is_checked_like_the_simulators(tmp_path, clips, capsys, size):
+    out = tmp_path / "ds"
+    assert _video(clips, out, "--task", "t", "--size", size) == 2
+    err = capsys.readouterr().err
+    assert "--size" in err and "[16, 1024]" in err
+    assert not out.exists() and not (tmp_path / ".ds.partial").exists()
+
+
+def test_video_upscaling_is_announced(tmp_path, clips, caplog):
+    with caplog.at_level("WARNING"):
+        assert _video(clips, tmp_path / "ds", "--task", "t", "--size", "96") == 0
+    assert "upscales 2 clip(s)" in caplog.text
+
+
+def test_a_clip_that_breaks_mid_write_leaves_no_staging(tmp_path, clips, capsys, monkeypatch):
+    from stdr_data.sources import video
+
+    real = video.decode
+
+    def truncated(path, size=None):
+        if path.name == "clip_1.mp4":
+            raise ValueError(f"{path}: unreadable video (truncated)")
+        return real(path, size)
+
+    monkeypatch.setattr(video, "decode", truncated)
+    out = tmp_path / "ds"
+    assert _video(clips, out, "--task", "t") == 2
+    assert "clip_1.mp4" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / ".ds.partial").exists()
+    monkeypatch.setattr(video, "decode", real)
+    assert _video(clips, out, "--task", "t") == 0  # nothing blocks the next run
+
+
+# -- 3. the VLM answer cache keeps only answers that validated -------------------------------------------
+def _vlm(ds, server, cache, *extra: str) -> int:
+    return cli_main(["annotate", str(ds), "--annotator", "vlm", "--vlm-url", server.url, "--model", "test-vlm",
+                     "--cache-dir", str(cache), "--frames", "6", "--concurrency", "1", "--k", "2", "--max-tries", "2",
+                     "--timeout", "2", "--retries", "0", *extra])
+
+
+def test_bad_answers_are_not_replayed_after_the_server_is_fixed(button_copy, tmp_path, capsys, caplog):
+    from . import vlm_server as S
+
+    cache = tmp_path / "cache"
+    with S.ScriptedVLM(default=S.text("[]")) as broken:
+        with caplog.at_level("WARNING"):
+            assert _vlm(button_copy, broken, cache) == 1
+        port = broken.port
+    assert "not cached" in caplog.text, "the rejects stay in the log"
+    assert not list(cache.glob("*.json"))
+    with S.ScriptedVLM(default=S.valid(2), port=port) as fixed:  # the same URL, now answering well
+        assert _vlm(button_copy, fixed, cache) == 0
+        assert len(fixed.requests) == 2, "every expert is asked again"
+        assert _vlm(button_copy, fixed, cache) == 0
+        assert len(fixed.requests) == 2, "the valid answers are cached"
+        assert _vlm(button_copy, fixed, cache, "--refresh-cache") == 0
+        assert len(fixed.requests) == 4, "--refresh-cache asks again"
+    with S.ScriptedVLM(default=S.valid(2)) as other:  # the same model name on another server
+        assert _vlm(button_copy, other, cache) == 0
+        assert len(other.requests) == 2, "the server is part of the key"
+        before = sorted(cache.iterdir())
+        assert _vlm(button_copy, other, tmp_path / "unused", "--no-cache") == 0
+        assert len(other.requests) == 4 and not (tmp_path / "unused").exists()
+        assert sorted(cache.iterdir()) == before
