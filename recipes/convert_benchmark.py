@@ -72,4 +72,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from stdr_data.dataclass_cli import run_main
+
+    raise SystemExit(run_main(main))

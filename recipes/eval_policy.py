@@ -70,4 +70,6 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from stdr_data.dataclass_cli import run_main
+
+    raise SystemExit(run_main(main))

@@ -88,4 +88,6 @@ def main(argv=None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    from stdr_data.dataclass_cli import run_main
+
+    raise SystemExit(run_main(main))

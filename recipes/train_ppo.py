@@ -261,29 +261,31 @@ def main(argv=None) -> Path:
     from stable_baselines3.common.vec_env import VecNormalize
 
     from stdr_data.dataclass_cli import parse_dataclass
+    from stdr_data.writer import OutputLock
     from stdr_models.envs import EnvSpec, make_vec_env
     from stdr_models.online import resolve_device
 
     args = parse_dataclass(Args, argv, __doc__)
+    extend = None
     if args.resume:
         if args.run_dir is None:
             raise SystemExit("--resume needs --run-dir (the folder of the run to continue)")
+        if not (args.run_dir / "config.json").is_file():
+            raise SystemExit(f"--resume: {args.run_dir} holds no run (no config.json)")
         extend = args.total_steps if args.total_steps != Args.total_steps else None
         args = dataclasses.replace(load_args(args.run_dir), resume=True, run_dir=args.run_dir)
         if extend is not None:  # `--resume --total-steps N` continues a run to a larger budget
             args.total_steps = extend
-            save_config(args, args.run_dir / "config.json")
     args = resolve_args(args)
     run_dir: Path = args.run_dir
+    # Everything is checked before anything is written: a failed command leaves no run folder behind.
     if not args.resume:
         if run_dir.exists() and any(run_dir.iterdir()):
             if not args.overwrite:
                 raise SystemExit(f"{run_dir} holds a run already: --resume continues it, --overwrite replaces it")
-            import shutil
-
-            shutil.rmtree(run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        save_config(args, run_dir / "config.json")
+            if not (run_dir / "config.json").is_file():
+                raise SystemExit(f"{run_dir} is not a run folder made by train_ppo (no config.json): refusing to "
+                                 "replace it; choose another --run-dir/--out")
     elif not (run_dir / "last.zip").exists():
         raise SystemExit(f"{run_dir}: no last.zip to resume from (the run stopped before its first evaluation); "
                          "start it again with --overwrite")
@@ -294,6 +296,20 @@ def main(argv=None) -> Path:
     venv, stdr = make_vec_env(spec, args.reward, n_envs=args.n_envs, seed=args.seed, checkpoint=args.reward_checkpoint,
                               device=device, gamma=args.gamma, success_reward=args.success_reward,
                               render_size=args.render_size, vec=args.vec, encode_in_workers=args.encode_in_workers)
+    try:
+        lock = OutputLock(run_dir, what="train_ppo run")  # one run per folder, held until this one ends
+    except BaseException:
+        venv.close()
+        raise
+    if not args.resume:
+        if run_dir.exists() and any(run_dir.iterdir()):
+            import shutil
+
+            shutil.rmtree(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(args, run_dir / "config.json")
+    elif extend is not None:
+        save_config(args, run_dir / "config.json")
     start_steps, best = 0, -1.0
     if args.resume:
         venv = VecNormalize.load(str(run_dir / "last_vecnormalize.pkl"), venv)
@@ -322,8 +338,11 @@ def main(argv=None) -> Path:
             callback.write_row()
     finally:
         venv.close()
+        lock.release()
     return run_dir
 
 
 if __name__ == "__main__":
-    main()
+    from stdr_data.dataclass_cli import run_main
+
+    raise SystemExit(run_main(main))

@@ -27,7 +27,7 @@ class Args:
     dataset: Path = Path("data/pick-place")  # LeRobot dataset with stage labels
     negatives: list[Path] = field(default_factory=list)  # more datasets whose failed episodes are negatives
     out: Path = Path("checkpoints/stdr")  # checkpoint folder (refused if it exists, see --overwrite)
-    labels: str = "active"  # "active": the annotator's stage_index; "truth": simulator truth (oracle)
+    labels: str = "active"  # "active": the active annotation; "truth": simulator truth; or an annotation's name
     camera: str | None = None  # default: the dataset's first camera
     encoder: str = "efficientnet-lite0"
     random_encoder: bool = False  # explicit opt-in to a randomly initialised trunk
@@ -79,6 +79,7 @@ def load_negatives(path: Path, camera: str, size: int, encoder: str, pretrained:
 def build_config(args: Args, device: str):
     """The STDRConfig for `args.dataset` (its camera, size, label names, grasp stage): (cfg, camera, size)."""
     from stdr_data import contract as C
+    from stdr_data.annotate.apply import resolve_labels
     from stdr_data.info import dataset_summary
     from stdr_models.configuration_stdr import STDRConfig
     from stdr_models.encoders import FrozenEncoder
@@ -90,13 +91,8 @@ def build_config(args: Args, device: str):
     if camera not in summary["cameras"]:
         raise SystemExit(f"{args.dataset} has no camera {camera!r}: {', '.join(summary['cameras'])}")
     size = args.image_size or summary["cameras"][camera][0]
-    if args.labels == "truth":
-        names, label_source = meta["stage_names"], "truth"
-    else:
-        active = meta.get("active_labels", {})
-        if "stage_names" not in active:
-            raise SystemExit(f"{args.dataset} has no active labels: run `stdr-data annotate` or pass --labels truth")
-        names, label_source = active["stage_names"], active["annotator"]
+    choice = resolve_labels(args.dataset, args.labels)  # the same resolver load_episodes uses
+    names, label_source = choice.stage_names, choice.source
     grasp_stage = meta.get("grasp_stage") if names == meta.get("stage_names") else None
     dim = FrozenEncoder(args.encoder, pretrained=not args.random_encoder).spec.dim
     cfg = STDRConfig(encoder=args.encoder, encoder_pretrained=not args.random_encoder, camera=camera,
@@ -141,4 +137,6 @@ def main(argv=None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    from stdr_data.dataclass_cli import run_main
+
+    raise SystemExit(run_main(main))

@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import sys
 import types
 import typing
+from collections.abc import Callable
 from pathlib import Path
+
+# What a careless user causes (a bad flag value, a missing or wrong file): one line, exit 2.
+USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError,
+                                                IsADirectoryError, PermissionError)
 
 
 def parse_dataclass[T](cls: type[T], argv: list[str] | None = None, description: str | None = None) -> T:
@@ -26,3 +33,24 @@ def parse_dataclass[T](cls: type[T], argv: list[str] | None = None, description:
         else:
             parser.add_argument(flag, type=Path if kind is Path else kind, default=default)
     return cls(**vars(parser.parse_args(argv)))
+
+
+def run_main(main: Callable[[list[str] | None], object], argv: list[str] | None = None) -> int:
+    """Run a recipe's `main` as a command: a user error (USER_ERRORS, or `SystemExit("message")`)
+    is one line on stderr and exit status 2; anything else is a bug and keeps its traceback
+    (STDR_TRACEBACK=1 shows it for user errors too)."""
+    prog = Path(sys.argv[0]).stem if sys.argv and sys.argv[0] else "stdr"
+    try:
+        main(argv) if argv is not None else main()  # type: ignore[call-arg]
+    except SystemExit as e:
+        if not isinstance(e.code, str):
+            raise
+        message = e.code
+    except USER_ERRORS as e:
+        if os.environ.get("STDR_TRACEBACK"):
+            raise
+        message = str(e) or type(e).__name__
+    else:
+        return 0
+    print(f"{prog}: error: {' '.join(message.split())}", file=sys.stderr)
+    return 2

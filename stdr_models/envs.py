@@ -88,10 +88,7 @@ def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto
 
     if reward not in STDR_VARIANTS:
         raise ValueError(f"{reward!r} is not an STDR reward")
-    if not (Path(checkpoint) / "config.json").exists():
-        raise FileNotFoundError(f"{checkpoint}: no STDR checkpoint (config.json) there; train one with "
-                                "`python -m recipes.train_reward`")
-    config = load_config(checkpoint)
+    config = load_config(checkpoint)  # "PATH is not an STDR checkpoint: ..." for anything else
     if reward == "stdr-progress-only" and config.use_stage:
         raise ValueError(f"{checkpoint}: --reward stdr-progress-only needs a reward model trained without the stage "
                          "discriminator (`python -m recipes.train_reward ... --no-use-stage`); this one has one")

@@ -146,15 +146,20 @@ def load_episodes(root: Path, *, encoder: str, pretrained: bool, image_size: int
                   labels: str = "active", views: tuple[str, ...] = ("plain",), device: str = "cpu",
                   cache_dir: Path | None = None, progress: bool = True) -> list[EpisodeData]:
     """Features + labels of every episode. `labels`: "active" (stage_index, from an annotator),
-    "truth" (the simulator's), or "none" (evaluation data without labels)."""
-    from stdr_data.annotate.apply import frame_table, has_feature, named_labels
+    "truth" (the simulator's), a stored annotation's name, or "none" (evaluation data without
+    labels); resolved by `stdr_data.annotate.apply.resolve_labels`, as train_reward's config is."""
+    from stdr_data.annotate.apply import frame_table, has_feature, named_labels, resolve_labels
     from stdr_data.episode_columns import read_episode_table
 
     root = Path(root)
+    choice = None if labels == "none" else resolve_labels(root, labels)  # before encoding: a bad name fails fast
     feats = encode_dataset(root, encoder=encoder, pretrained=pretrained, image_size=image_size, camera=camera,
                            views=views, device=device, cache_dir=cache_dir, progress=progress)
     table = read_episode_table(root)
-    stage = None if labels == "none" else named_labels(root, None if labels == "active" else "truth")
+    stage = None if choice is None else named_labels(root, choice.name)
+    k = len(choice.stage_names) if choice is not None else 0
+    if stage is not None and (bad := [e for e, lab in stage.items() if len(lab) and lab.max() >= k]):
+        raise ValueError(f"{root}: labels {labels!r} of episode(s) {bad[:10]} go past its {k} stages")
     truth = named_labels(root, "truth") if has_feature(root, C.TRUTH_STAGE) else None
     grasp_col = C.GRASP if has_feature(root, C.GRASP) else (C.TRUTH_GRASP if has_feature(root, C.TRUTH_GRASP) else None)
     cols = [c for c in (grasp_col, C.SUCCESS) if c and has_feature(root, c)]

@@ -42,14 +42,60 @@ class STDROutput:
     distance: Tensor  # normalised Mahalanobis distance to the stage's expert features
 
 
+class NotAnSTDRCheckpoint(ValueError):
+    """A path given as a checkpoint that is not one (a user error: one line, not a draccus or safetensors trace)."""
+
+    def __init__(self, path, why: str) -> None:
+        super().__init__(f"{path} is not an STDR checkpoint: {why}")
+
+
 def load_config(path) -> STDRConfig:
     """The checkpoint's config.json (LeRobot's registry resolves its "type"); not STDR's is an error."""
+    import json
+    from pathlib import Path
+
     from lerobot.configs.rewards import RewardModelConfig
 
-    config = RewardModelConfig.from_pretrained(path)
+    file = Path(str(path)) / "config.json"
+    if not file.is_file():
+        raise NotAnSTDRCheckpoint(path, "no config.json (train one with `python -m recipes.train_reward`)")
+    try:
+        kind = json.loads(file.read_text()).get("type")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as e:
+        raise NotAnSTDRCheckpoint(path, f"config.json is not a JSON object ({e})") from None
+    if kind != STDRConfig.__name__.removesuffix("Config").lower():
+        raise NotAnSTDRCheckpoint(path, f"config.json has \"type\": {kind!r}, expected \"stdr\"")
+    try:
+        config = RewardModelConfig.from_pretrained(path)
+    except Exception as e:  # draccus: fields of another version or hand-edited values
+        raise NotAnSTDRCheckpoint(path, f"config.json does not parse as an STDR config ({str(e).splitlines()[0]})") \
+            from e
     if not isinstance(config, STDRConfig):
-        raise ValueError(f"{path} holds a {type(config).__name__} checkpoint, not an STDR one")
+        raise NotAnSTDRCheckpoint(path, f"it holds a {type(config).__name__} checkpoint")
     return config
+
+
+def check_success(success, n: int) -> Tensor:
+    """`success` as a (n,) bool tensor: one flag per window, bools or exact 0/1 numbers (a tensor, an
+    array or a list). Anything else (another shape, NaN, 0.5) is an error, never broadcast or rounded:
+    success pays the maximum reward."""
+    import numpy as np
+
+    if not torch.is_tensor(success):
+        success = np.asarray(success)
+        if success.dtype.kind not in "biuf":
+            raise ValueError(f"success must be bool (or 0/1 numbers), got dtype {success.dtype}")
+    t = success if torch.is_tensor(success) else torch.as_tensor(success)
+    if tuple(t.shape) != (n,):
+        raise ValueError(f"success must have shape ({n},), one flag per environment/window, got {tuple(t.shape)}")
+    if t.dtype == torch.bool:
+        return t
+    if t.is_complex() or not (t.is_floating_point() or t.dtype in (torch.uint8, torch.int8, torch.int16,
+                                                                   torch.int32, torch.int64)):
+        raise ValueError(f"success must be bool (or 0/1 numbers), got dtype {t.dtype}")
+    if not bool(((t == 0) | (t == 1)).all()):
+        raise ValueError(f"success must be bool or exactly 0/1, got {t.tolist()[:8]} (NaN and fractions are errors)")
+    return t == 1
 
 
 class StageDiscriminator(nn.Module):
@@ -141,10 +187,13 @@ class STDRRewardModel(PreTrainedRewardModel):
         if config is None:
             config = load_config(pretrained_name_or_path)
         weights = path / "model.safetensors"
-        if not weights.exists():
-            raise FileNotFoundError(f"{path}: no model.safetensors (not an STDR checkpoint?)")
-        with safe_open(str(weights), framework="pt") as f:
-            size = f.get_slice("db_progress").get_shape()[0]
+        if not weights.is_file():
+            raise NotAnSTDRCheckpoint(path, "no model.safetensors")
+        try:
+            with safe_open(str(weights), framework="pt") as f:
+                size = f.get_slice("db_progress").get_shape()[0]
+        except Exception as e:  # truncated or not safetensors at all
+            raise NotAnSTDRCheckpoint(path, f"model.safetensors is unreadable ({e})") from None
         try:
             return super().from_pretrained(pretrained_name_or_path, config=config, strict=True, database_size=size,
                                            **kwargs)
@@ -244,7 +293,7 @@ class STDRRewardModel(PreTrainedRewardModel):
         reward = ((stage.float() + p) / k).clamp(0.0, 1.0)
         reward = torch.nan_to_num(reward, nan=0.0, posinf=1.0, neginf=0.0)
         if success is not None:
-            reward = torch.where(success.to(reward.device).bool(), torch.ones_like(reward), reward)
+            reward = torch.where(check_success(success, b).to(reward.device), torch.ones_like(reward), reward)
         return STDROutput(reward, stage, raw, p, p_reg, err, grasp, d)
 
     # -- LeRobot API ---------------------------------------------------------------------------

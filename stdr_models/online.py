@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from stdr_models.modeling_stdr import STDROutput, STDRRewardModel
+from stdr_models.modeling_stdr import STDROutput, STDRRewardModel, check_success
 
 
 def resolve_device(device: str) -> str:
@@ -23,12 +23,23 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def env_indices(env_ids, num_envs: int, device=None) -> torch.Tensor:
+    """Environment ids (a list, array or tensor of integers in [0, num_envs)) as a long tensor;
+    negative, fractional, boolean or out-of-range ids are errors (never wrapped or truncated)."""
+    ids = env_ids.detach().cpu().numpy() if torch.is_tensor(env_ids) else np.asarray(env_ids)
+    if ids.ndim != 1 or (ids.size and (ids.dtype == bool or not np.issubdtype(ids.dtype, np.integer))):
+        raise ValueError(f"env_ids must be a 1-D sequence of integer environment indices, got {env_ids!r}")
+    if ids.size and (ids.min() < 0 or ids.max() >= num_envs):
+        raise ValueError(f"env_ids must be in [0, {num_envs}), got {ids.tolist()}")
+    return torch.as_tensor(ids.astype(np.int64), device=device)
+
+
 def mark_fresh(fresh: torch.Tensor, env_ids=None) -> None:
     """Flag envs (all when None) as starting a new episode: their next frame refills their state."""
     if env_ids is None:
         fresh[:] = True
     else:
-        fresh[torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=fresh.device)] = True
+        fresh[env_indices(env_ids, len(fresh), fresh.device)] = True
 
 
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
@@ -78,10 +89,14 @@ class STDRReward:
     @torch.no_grad()
     def prime_features(self, env_ids, feats) -> None:
         """`prime` for frames already encoded (by `encode`, here or in an env worker)."""
-        ids = torch.as_tensor(np.asarray(env_ids), dtype=torch.long, device=self.device)
+        ids = env_indices(env_ids, self.num_envs, self.device)
         if len(ids) == 0:
             return
-        feats = torch.as_tensor(np.asarray(feats), dtype=torch.float32, device=self.device)
+        feats = torch.as_tensor(feats if torch.is_tensor(feats) else np.asarray(feats), dtype=torch.float32,
+                                device=self.device)
+        if feats.shape != (len(ids), self.config.feature_dim):
+            raise ValueError(f"expected features of shape ({len(ids)}, {self.config.feature_dim}), got "
+                             f"{tuple(feats.shape)}")
         self._window[ids] = feats[:, None].expand(-1, self.config.window, -1)
         self._fresh[ids] = False
 
@@ -96,6 +111,10 @@ class STDRReward:
     @torch.no_grad()
     def __call__(self, frames: np.ndarray, success: np.ndarray | None = None) -> np.ndarray:
         """frames (N, H, W, 3) uint8, success (N,) -> rewards (N,) float32 in [0, 1]."""
+        if torch.is_tensor(frames):
+            frames = frames.detach().cpu().numpy()
+        if not isinstance(frames, np.ndarray):
+            raise ValueError(f"expected frames as a uint8 array (N, H, W, 3), got {type(frames).__name__}")
         if frames.ndim != 4 or frames.shape[0] != self.num_envs or frames.shape[-1] != 3:
             raise ValueError(f"expected frames of shape ({self.num_envs}, H, W, 3), got {frames.shape}")
         if frames.dtype != np.uint8:
@@ -110,12 +129,12 @@ class STDRReward:
         if feats.shape != (self.num_envs, self.config.feature_dim):
             raise ValueError(f"expected features of shape ({self.num_envs}, {self.config.feature_dim}), "
                              f"got {tuple(feats.shape)}")
+        s = None if success is None else check_success(success, self.num_envs)  # bad input leaves the window as it is
         w = torch.roll(self._window, shifts=-1, dims=1)
         w[:, -1] = feats
         fresh = self._fresh
         w[fresh] = feats[fresh][:, None].expand(-1, self.config.window, -1)
         self._window = w
         self._fresh = torch.zeros_like(fresh)
-        s = None if success is None else torch.as_tensor(np.asarray(success), device=self.device)
         self.last = self.model.score(w, s)
         return self.last.reward.cpu().numpy().astype(np.float32)

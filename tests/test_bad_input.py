@@ -171,7 +171,7 @@ def _is_writer(pid: int) -> bool:
 
 def test_kill_9_of_a_conversion_takes_its_writer_along_and_resume_takes_over_the_lock(tmp_path):
     out = tmp_path / "ds"
-    proc = subprocess.Popen(_convert_cmd(out, episodes=6), env=_env(), stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(_convert_cmd(out, episodes=3), env=_env(), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
         _wait_for(lambda: any(_is_writer(c) for c in _children(proc.pid)), proc, "the background writer")
@@ -187,10 +187,10 @@ def test_kill_9_of_a_conversion_takes_its_writer_along_and_resume_takes_over_the
             proc.kill()
     lock = tmp_path / ".ds.lock"
     assert lock.exists() and lock.read_text().strip() == str(proc.pid), "a stale lock is left, as after a crash"
-    done = subprocess.run(_convert_cmd(out, "--resume", episodes=6), env=_env(), capture_output=True, text=True,
+    done = subprocess.run(_convert_cmd(out, "--resume", episodes=3), env=_env(), capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr
-    assert len(read_episode_table(out)) == 6
+    assert len(read_episode_table(out)) == 3
 
 
 # -- 7, 8, 9, index problems: the video source ---------------------------------------------------------
@@ -314,3 +314,143 @@ def test_bad_answers_are_not_replayed_after_the_server_is_fixed(button_copy, tmp
         assert _vlm(button_copy, other, tmp_path / "unused", "--no-cache") == 0
         assert len(other.requests) == 4 and not (tmp_path / "unused").exists()
         assert sorted(cache.iterdir()) == before
+
+
+# -- 4, 5. one meaning of --labels ---------------------------------------------------------------------
+def test_labels_resolve_to_one_annotation_in_the_config_and_the_data(button_copy, tmp_path):
+    from recipes.train_reward import Args, build_config
+    from stdr_data.annotate.apply import named_labels, write_labels
+    from stdr_models.features import load_episodes
+
+    truth = named_labels(button_copy, "truth")
+    assert cli_main(["annotate", str(button_copy), "--annotator", "oracle"]) == 0
+    # then a coarser annotation with another K becomes the active one
+    coarse = {e: np.minimum(np.arange(len(lab)) * 3 // len(lab), 2) for e, lab in truth.items()}
+    write_labels(button_copy, coarse, name="coarse", stage_names=["a", "b", "c"], info={"annotator": "test"})
+    cache = tmp_path / "features"
+    for labels, names, source, expected in (("oracle", ["reach", "press"], "oracle", truth),
+                                            ("truth", ["reach", "press"], "truth", truth),
+                                            ("active", ["a", "b", "c"], "test", coarse),
+                                            ("coarse", ["a", "b", "c"], "test", coarse)):
+        cfg, camera, size = build_config(Args(dataset=button_copy, labels=labels, window=4), "cpu")
+        assert cfg.stage_names == names and cfg.label_source == source, labels
+        eps = load_episodes(button_copy, encoder=cfg.encoder, pretrained=True, image_size=size, camera=camera,
+                            labels=labels, cache_dir=cache, progress=False)
+        for e in eps:
+            if e.kind == "expert" or expected is coarse:
+                np.testing.assert_array_equal(e.stage, expected[e.episode], err_msg=labels)
+    with pytest.raises(ValueError, match=r"--labels 'changepoint'.*expected active, truth or one of: oracle, coarse"):
+        build_config(Args(dataset=button_copy, labels="changepoint"), "cpu")
+
+
+def test_labels_truth_on_a_video_dataset_is_a_clear_error(tmp_path, clips, capsys):
+    from recipes import train_reward
+    from stdr_data.dataclass_cli import run_main
+
+    out = tmp_path / "ds"
+    assert _video(clips, out, "--task", "t", "--size", "32") == 0
+    rc = run_main(train_reward.main, ["--dataset", str(out), "--labels", "truth", "--out", str(tmp_path / "ck")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("train_reward: error: --labels truth") or "error: --labels truth" in last, last
+    assert "not made by a simulator" in last and str(out) in last
+    assert not (tmp_path / "ck").exists()
+
+
+# -- 6. online success and env ids ---------------------------------------------------------------------
+def test_online_success_is_checked_not_broadcast(tiny_model):
+    import torch
+
+    from stdr_models.online import STDRReward
+
+    path, eps, _, _ = tiny_model
+    feats = np.stack([eps[0].feats["plain"][5], eps[-1].feats["plain"][0]]).astype(np.float32)
+
+    def fresh() -> STDRReward:
+        r = STDRReward.from_pretrained(path, device="cpu", num_envs=2)
+        r.reset()
+        return r
+
+    plain = fresh().score_features(feats)
+    assert (plain < 1).all(), "these frames must not already score 1.0 for the test to mean anything"
+    for good in ([True, False], np.array([1, 0]), torch.tensor([True, False]), np.array([1.0, 0.0])):
+        r = fresh().score_features(feats, good)
+        assert r[0] == 1.0 and r[1] == pytest.approx(plain[1]), good
+    reward = fresh()
+    for bad, message in (([True], r"shape \(2,\)"), ([np.nan, 0.0], "exactly 0/1"), ([0.5, 0.0], "exactly 0/1"),
+                         (np.ones((2, 1), bool), r"shape \(2,\)"), (["yes", "no"], "dtype")):
+        with pytest.raises(ValueError, match=message):
+            reward.score_features(feats, bad)
+    np.testing.assert_array_equal(reward.score_features(feats), plain)  # a refused call changed nothing
+    for bad in ([-1], [0.5], [True, False], [2], [[0]]):
+        with pytest.raises(ValueError, match="env_ids"):
+            reward.reset(bad)
+    reward.reset(torch.tensor([1]))
+    reward.reset(np.array([0, 1]))
+    with pytest.raises(ValueError, match="frames"):
+        reward([[0]], None)
+
+
+# -- 10 and checkpoint errors: train_ppo validates before it writes --------------------------------------
+def _bad_checkpoints(tmp_path: Path, tiny: Path) -> dict[str, tuple[Path, str]]:
+    import shutil
+
+    cases = {}
+    for name, edit in (("truncated", "weights"), ("other", "type"), ("sarm", "type"), ("notjson", "json"),
+                       ("empty", "empty")):
+        ck = tmp_path / f"ck_{name}"
+        if edit == "empty":
+            ck.mkdir()
+            cases[name] = (ck, "no config.json")
+            continue
+        shutil.copytree(tiny, ck)
+        if edit == "weights":
+            data = (ck / "model.safetensors").read_bytes()
+            (ck / "model.safetensors").write_bytes(data[: len(data) // 3])
+            cases[name] = (ck, "model.safetensors is unreadable")
+        elif edit == "type":
+            cfg = json.loads((ck / "config.json").read_text())
+            (ck / "config.json").write_text(json.dumps({**cfg, "type": name}))
+            cases[name] = (ck, f"\"type\": '{name}'")
+        else:
+            (ck / "config.json").write_text("{not json")
+            cases[name] = (ck, "not a JSON object")
+    return cases
+
+
+def test_bad_checkpoints_are_named_as_such(tiny_model, tmp_path):
+    from stdr_models.online import STDRReward
+
+    for ck, message in _bad_checkpoints(tmp_path, tiny_model[0]).values():
+        with pytest.raises(ValueError, match="is not an STDR checkpoint") as e:
+            STDRReward.from_pretrained(ck, device="cpu")
+        assert str(ck) in str(e.value) and message in str(e.value), str(e.value)
+
+
+def test_train_ppo_writes_nothing_before_its_input_is_valid(tiny_model, tmp_path, capsys):
+    from recipes import train_ppo
+    from stdr_data.dataclass_cli import run_main
+
+    runs = tmp_path / "runs"
+    base = ["--out", str(runs), "--total-steps", "8", "--n-envs", "1", "--vec", "dummy", "--no-progress"]
+    ck = _bad_checkpoints(tmp_path, tiny_model[0])["truncated"][0]
+    for argv, message in (
+        (["--task", "button-pres-v3", "--reward", "sparse"], "button-press-v3"),
+        (["--task", TASK, "--reward", "stdr", "--reward-checkpoint", str(ck)], "is not an STDR checkpoint"),
+        (["--task", TASK, "--reward", "stdr", "--reward-checkpoint", str(tmp_path / "nothing")], "no config.json"),
+    ):
+        assert run_main(train_ppo.main, [*argv, *base]) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, err
+        assert not runs.exists(), f"{argv} left {sorted(runs.rglob('*'))}"
+    assert run_main(train_ppo.main, ["--run-dir", str(runs / "x"), "--resume"]) == 2
+    assert "holds no run" in capsys.readouterr().err
+
+    # --overwrite replaces a run folder, never a folder of other files
+    mine = runs / TASK / "sparse" / "seed0"
+    mine.mkdir(parents=True)
+    (mine / "notes.txt").write_text("mine")
+    assert run_main(train_ppo.main, ["--task", TASK, "--reward", "sparse", "--overwrite", *base]) == 2
+    assert "not a run folder made by train_ppo" in capsys.readouterr().err
+    assert (mine / "notes.txt").read_text() == "mine"

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +107,44 @@ def write_labels(root: Path, labels: dict[int, np.ndarray], *, name: str, stage_
 def has_feature(root: Path, feature: str) -> bool:
     info = json.loads((Path(root) / "meta" / "info.json").read_text())
     return feature in info["features"]
+
+
+@dataclass(frozen=True)
+class LabelChoice:
+    """Which stage labels a `--labels` value means: what `named_labels` takes, their stage names and
+    the source a model trained on them records."""
+
+    name: str | None  # None: the active `stage_index` column; "truth"; or an annotation's name
+    stage_names: list[str]
+    source: str
+
+
+def resolve_labels(root: Path, labels: str) -> LabelChoice:
+    """The one meaning of `--labels`: "active" (the annotation made active last), "truth" (the
+    simulator's) or the name of any annotation stored in the dataset. Labels and stage names always
+    come from the same annotation."""
+    root = Path(root)
+    meta_path = root / "meta" / C.STDR_META_FILE
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    annotations = meta.get("annotations", {})
+    stored = f"; stored annotations: {', '.join(annotations)}" if annotations else ""
+    if labels == "active":
+        active = meta.get("active_labels", {})
+        if "stage_names" not in active or not has_feature(root, C.STAGE):
+            raise ValueError(f"--labels active: {root} has no active labels (no '{C.STAGE}' column): run "
+                             f"`stdr-data annotate` first or pass --labels truth{stored}")
+        return LabelChoice(None, list(active["stage_names"]), str(active["annotator"]))
+    if labels == "truth":
+        if "stage_names" not in meta or not has_feature(root, C.TRUTH_STAGE):
+            raise ValueError(f"--labels truth: {root} has no simulator truth (no '{C.TRUTH_STAGE}' column or stage "
+                             f"names; it was not made by a simulator): use --labels active after `stdr-data annotate`"
+                             f"{stored}")
+        return LabelChoice("truth", list(meta["stage_names"]), "truth")
+    if labels in annotations:
+        return LabelChoice(labels, list(annotations[labels]["stage_names"]),
+                           str(annotations[labels].get("annotator", labels)))
+    raise ValueError(f"--labels {labels!r}: {root} has no annotation of that name; expected active, truth"
+                     f"{' or one of: ' + ', '.join(annotations) if annotations else ''}")
 
 
 def named_labels(root: Path, name: str | None = None) -> dict[int, np.ndarray]:
