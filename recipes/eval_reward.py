@@ -12,6 +12,7 @@ the success flag cannot carry the score); `reward_with_success` curves are plott
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,6 +125,28 @@ def plot(scores: dict, episodes, title: str, path: Path) -> None:
     plt.close(fig)
 
 
+def fit_warnings(cfg, dataset: Path) -> list[str]:
+    """Why this checkpoint's figures on `dataset` may mean nothing: another task's stages (AUROC 0.5
+    and VOC 0 came out silently), or the very data it was trained on."""
+    from stdr_data import contract as C
+    from stdr_models.features import dataset_fingerprint
+
+    meta_path = Path(dataset) / "meta" / C.STDR_META_FILE
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    out = []
+    names = meta.get("stage_names")
+    if names and len(names) != len(cfg.stage_names):
+        out.append(f"the checkpoint has K={len(cfg.stage_names)} stages {cfg.stage_names}, {dataset} (task "
+                   f"{meta.get('task', '?')}) has K={len(names)} {names}: is it a checkpoint for another task?")
+    elif names and cfg.label_source == "truth" and list(names) != list(cfg.stage_names):
+        out.append(f"the checkpoint was trained on the stages {cfg.stage_names}, {dataset} (task "
+                   f"{meta.get('task', '?')}) defines {names}: is it a checkpoint for another task?")
+    if cfg.dataset_fingerprint and cfg.dataset_fingerprint == dataset_fingerprint(dataset):
+        out.append(f"{dataset} is the dataset the checkpoint was trained on: these are training figures, not "
+                   "held-out ones")
+    return out
+
+
 def main(argv=None) -> dict:
     from stdr_data.dataclass_cli import parse_dataclass
     from stdr_models.features import load_episodes
@@ -133,13 +156,16 @@ def main(argv=None) -> dict:
     device = resolve_device(args.device)
     model = STDRReward.from_pretrained(args.checkpoint, device=device).model
     cfg = model.config
+    warnings = fit_warnings(cfg, args.dataset)
+    for w in warnings:
+        print(f"WARNING: {w}", file=sys.stderr, flush=True)
     episodes = load_episodes(args.dataset, encoder=cfg.encoder, pretrained=cfg.encoder_pretrained,
                              image_size=cfg.image_size, camera=cfg.camera, labels="none", device=device,
                              cache_dir=args.cache_dir)
     report, scores = evaluate(model, episodes, device)
     out = args.out or args.checkpoint / f"eval-{args.dataset.name}"
     out.mkdir(parents=True, exist_ok=True)
-    report = {"checkpoint": str(args.checkpoint), "dataset": str(args.dataset), **report}
+    report = {"checkpoint": str(args.checkpoint), "dataset": str(args.dataset), **report, "warnings": warnings}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     plot(scores, episodes, f"{args.dataset.name}: STDR reward", out / "reward_curves.png")
     print(json.dumps(report, indent=2))

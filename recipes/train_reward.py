@@ -47,6 +47,19 @@ class Args:
     overwrite: bool = False
     cache_dir: Path | None = None
 
+    def __post_init__(self) -> None:
+        """Out-of-range values are errors, never read as "unset" (`--epochs 0` used to train 1 step)."""
+        for flag, value in (("--epochs", self.epochs), ("--window", self.window), ("--batch-size", self.batch_size)):
+            if value < 1:
+                raise ValueError(f"{flag} must be >= 1, got {value}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"--steps must be >= 1 (or left out to use --epochs), got {self.steps}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"--learning-rate must be > 0, got {self.learning_rate}")
+        if self.image_size is not None and not 16 <= self.image_size <= 1024:
+            raise ValueError(f"--image-size must be in [16, 1024] pixels (or left out for the dataset's), "
+                             f"got {self.image_size}")
+
 
 def resolve_device(device: str) -> str:
     if device == "auto":

@@ -454,3 +454,72 @@ def test_train_ppo_writes_nothing_before_its_input_is_valid(tiny_model, tmp_path
     assert run_main(train_ppo.main, ["--task", TASK, "--reward", "sparse", "--overwrite", *base]) == 2
     assert "not a run folder made by train_ppo" in capsys.readouterr().err
     assert (mine / "notes.txt").read_text() == "mine"
+
+
+# -- weak messages: out-of-range values, two annotations at once, a checkpoint for another task ------------
+@pytest.mark.parametrize(("flags", "message"), [(["--k", "0"], "--k must be >= 1"),
+                                                (["--frames", "0"], "--frames must be >= 1")])
+def test_annotate_out_of_range_values_are_errors(button_copy, capsys, flags, message):
+    assert cli_main(["annotate", str(button_copy), "--annotator", "changepoint", *flags]) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--epochs", "0"], "--epochs must be >= 1"), (["--epochs", "-3"], "--epochs must be >= 1"),
+    (["--steps", "0"], "--steps must be >= 1"), (["--image-size", "0"], "--image-size must be in [16, 1024]"),
+])
+def test_train_reward_out_of_range_values_are_errors(button_dataset, tmp_path, capsys, flags, message):
+    from recipes import train_reward
+    from stdr_data.dataclass_cli import run_main
+
+    assert run_main(train_reward.main, ["--dataset", str(button_dataset), "--labels", "truth",
+                                        "--out", str(tmp_path / "ck"), *flags]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "ck").exists()
+
+
+def test_two_annotations_at_once_are_refused_with_the_pid(button_copy, capsys):
+    code = (f"import time\nfrom stdr_data.writer import OutputLock\nlock = OutputLock({str(button_copy)!r})\n"
+            "print('held', flush=True)\ntime.sleep(120)")
+    holder = subprocess.Popen([sys.executable, "-c", code], env=_env(), stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = (button_copy / "meta" / "info.json").read_text()
+        assert cli_main(["annotate", str(button_copy), "--annotator", "oracle"]) == 2
+        assert f"in use by PID {holder.pid}" in capsys.readouterr().err
+        assert (button_copy / "meta" / "info.json").read_text() == before
+    finally:
+        holder.kill()
+        holder.wait()
+    assert cli_main(["annotate", str(button_copy), "--annotator", "oracle"]) == 0  # the dead holder's lock is free
+
+
+def test_eval_reward_figures_and_a_checkpoint_for_another_task(tiny_model, button_dataset, pick_place_dataset,
+                                                               tmp_path, capsys):
+    import torch
+
+    from recipes import eval_reward
+    from stdr_models.features import windows
+    from stdr_models.online import STDRReward
+
+    path, _, _, cache = tiny_model
+    report = eval_reward.main(["--checkpoint", str(path), "--dataset", str(button_dataset), "--device", "cpu",
+                               "--out", str(tmp_path / "a"), "--cache-dir", str(cache)])
+    err = capsys.readouterr().err
+    assert "WARNING: the checkpoint has K=4" in err and "K=2" in err and report["warnings"]
+    # on its own training data: said so, and the figures are the model's own scores
+    report = eval_reward.main(["--checkpoint", str(path), "--dataset", str(pick_place_dataset), "--device", "cpu",
+                               "--out", str(tmp_path / "b"), "--cache-dir", str(cache)])
+    assert "the dataset the checkpoint was trained on" in capsys.readouterr().err
+    model = STDRReward.from_pretrained(path, device="cpu").model
+    _, eps, _, _ = tiny_model
+    with torch.no_grad():
+        means = {e.episode: float(model.score(torch.from_numpy(windows(e.feats["plain"], model.config.window)))
+                                  .reward.mean()) for e in eps}
+    experts = [means[e.episode] for e in eps if e.kind == "expert"]
+    others = [means[e.episode] for e in eps if e.kind != "expert"]
+    assert report["mean_reward_expert"] == pytest.approx(np.mean(experts), abs=1e-6)
+    assert report["mean_reward_negative"] == pytest.approx(np.mean(others), abs=1e-6)
+    assert report["auroc_expert_vs_negative"] == pytest.approx(eval_reward.auroc(experts, others))
+    assert (tmp_path / "b" / "report.json").exists() and (tmp_path / "b" / "reward_curves.png").stat().st_size > 0

@@ -67,10 +67,32 @@ def sarm_labels(root: Path, table, experts: list[int]) -> tuple[dict[int, np.nda
     return labels, stage_names
 
 
+def check_args(args: Namespace) -> None:
+    """Out-of-range values are errors, never read as "unset" (`--k 0` used to mean "the task's K")."""
+    for flag in ("k", "frames", "reference", "max_tries", "concurrency", "max_frames"):
+        value = getattr(args, flag, None)
+        if value is not None and value < 1:
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {value}")
+    for flag in ("timeout",):
+        value = getattr(args, flag, None)
+        if value is not None and not value > 0:
+            raise ValueError(f"--{flag} must be > 0, got {value}")
+
+
 def annotate_dataset(args: Namespace) -> dict:
+    """Annotate `args.dataset` in place, holding its lock (one writer at a time: another annotation
+    or a conversion to the same folder is refused with its PID)."""
+    from stdr_data.writer import OutputLock
+
+    check_args(args)
     root = Path(args.dataset)
     if not (root / "meta" / "info.json").exists():
         raise FileNotFoundError(f"{root} is not a LeRobot dataset (no meta/info.json)")
+    with OutputLock(root, what="annotation or conversion"):
+        return _annotate(args, root)
+
+
+def _annotate(args: Namespace, root: Path) -> dict:
     table = read_episode_table(root)
     meta = _meta(root)
     kinds = table[C.EPISODE_KIND] if C.EPISODE_KIND in table.columns else None
