@@ -83,8 +83,9 @@ def test_bad_reward_arguments(tiny_model, tmp_path):
     with pytest.raises(ValueError, match="--no-use-stage"):
         train_ppo.main([*TINY, "--reward", "stdr-progress-only", "--reward-checkpoint", str(tiny_model[0]),
                         "--out", str(tmp_path / "b")])
-    with pytest.raises(FileNotFoundError, match="no STDR checkpoint"):
+    with pytest.raises(ValueError, match="is not an STDR checkpoint: no config.json"):
         train_ppo.main([*TINY, "--reward", "stdr", "--reward-checkpoint", str(tmp_path), "--out", str(tmp_path / "c")])
+    assert not (tmp_path / "c").exists(), "nothing is written before the input is valid"
 
 
 def test_evaluation_reports_truth_stage_and_grasp():
