@@ -101,25 +101,23 @@ def test_overwrite_refuses_a_folder_it_did_not_make(tmp_path, capsys, clips):
 
 
 # -- 2. one run per output ---------------------------------------------------------------------------
-def test_a_second_run_on_the_same_output_is_refused_while_the_first_runs(tmp_path):
+def test_a_second_run_on_the_same_output_is_refused_while_the_first_runs(tmp_path, capsys):
     out = tmp_path / "ds"
     lock = tmp_path / ".ds.lock"
-    first = subprocess.Popen(_convert_cmd(out, episodes=2), env=_env(), stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(_convert_cmd(out), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for(lambda: lock.exists() and lock.read_text().strip() == str(first.pid), first, "the first run's lock")
-        for extra in ([], ["--overwrite"], ["--resume"]):
-            second = subprocess.run(_convert_cmd(out, *extra, episodes=2), env=_env(), capture_output=True, text=True,
-                                    timeout=300)
-            assert second.returncode == 2, second.stderr
-            assert f"in use by PID {first.pid}" in second.stderr, second.stderr
-            assert "Traceback" not in second.stderr
+        for extra in ([], ["--overwrite"], ["--resume"]):  # the second run: this process
+            assert cli_main(_convert_cmd(out, *extra)[3:]) == 2
+            err = capsys.readouterr().err
+            assert f"in use by PID {first.pid}" in err, err
+            assert first.poll() is None, "the first run ended before the second was refused: the test proves nothing"
         _, err = first.communicate(timeout=300)
     finally:
         if first.poll() is None:
             first.kill()
     assert first.returncode == 0, err
-    assert len(read_episode_table(out)) == 2
+    assert len(read_episode_table(out)) == 1
 
 
 def test_a_staging_folder_without_a_plan_gets_one_clear_advice(tmp_path, capsys):
@@ -187,9 +185,7 @@ def test_kill_9_of_a_conversion_takes_its_writer_along_and_resume_takes_over_the
             proc.kill()
     lock = tmp_path / ".ds.lock"
     assert lock.exists() and lock.read_text().strip() == str(proc.pid), "a stale lock is left, as after a crash"
-    done = subprocess.run(_convert_cmd(out, "--resume", episodes=3), env=_env(), capture_output=True, text=True,
-                          timeout=600)
-    assert done.returncode == 0, done.stderr
+    assert cli_main(_convert_cmd(out, "--resume", episodes=3)[3:]) == 0
     assert len(read_episode_table(out)) == 3
 
 
