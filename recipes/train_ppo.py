@@ -24,6 +24,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -255,6 +256,26 @@ def append_eval_csv(path: Path, row: dict) -> None:
         f.flush()
 
 
+def task_fit_warning(env: str, task: str, config) -> str | None:
+    """Why a reward checkpoint may belong to another task: another K than the task's stages, or
+    other stage names where it was trained on simulator truth (a VLM annotation may choose its own)."""
+    try:
+        if env == "metaworld":
+            from stdr_data.stages.metaworld import stage_spec
+        elif env == "maniskill":
+            from stdr_data.stages.maniskill import stage_spec
+        else:
+            return None
+        names = list(stage_spec(task).names)
+    except (ImportError, ValueError):
+        return None
+    trained = list(config.stage_names)
+    if len(trained) != len(names) or (config.label_source == "truth" and trained != names):
+        return (f"the reward checkpoint has stages {trained} ({config.label_source} labels), {task} has {names}: "
+                "is it a checkpoint for another task?")
+    return None
+
+
 def main(argv=None) -> Path:
     import torch
     from stable_baselines3 import PPO
@@ -296,6 +317,9 @@ def main(argv=None) -> Path:
     venv, stdr = make_vec_env(spec, args.reward, n_envs=args.n_envs, seed=args.seed, checkpoint=args.reward_checkpoint,
                               device=device, gamma=args.gamma, success_reward=args.success_reward,
                               render_size=args.render_size, vec=args.vec, encode_in_workers=args.encode_in_workers)
+    stage_names = getattr(getattr(stdr, "config", None), "stage_names", None)  # STDR, not VIP/LIV
+    if stage_names is not None and (warning := task_fit_warning(args.env, args.task, stdr.config)):
+        print(f"WARNING: {warning}", file=sys.stderr, flush=True)
     try:
         lock = OutputLock(run_dir, what="train_ppo run")  # one run per folder, held until this one ends
     except BaseException:

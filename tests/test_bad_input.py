@@ -519,3 +519,12 @@ def test_eval_reward_figures_and_a_checkpoint_for_another_task(tiny_model, butto
     assert report["mean_reward_negative"] == pytest.approx(np.mean(others), abs=1e-6)
     assert report["auroc_expert_vs_negative"] == pytest.approx(eval_reward.auroc(experts, others))
     assert (tmp_path / "b" / "report.json").exists() and (tmp_path / "b" / "reward_curves.png").stat().st_size > 0
+
+
+def test_a_checkpoint_for_another_task_is_flagged_for_train_ppo(tiny_model):
+    from recipes.train_ppo import task_fit_warning
+    from stdr_models.modeling_stdr import load_config
+
+    cfg = load_config(tiny_model[0])  # pick-place stages, truth labels
+    assert task_fit_warning("metaworld", "pick-place-v3", cfg) is None
+    assert "another task" in task_fit_warning("metaworld", TASK, cfg)
