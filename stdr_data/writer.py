@@ -16,9 +16,10 @@ replaced unless asked, then only once its replacement is complete, and only if i
 toolkit made (its `meta/stdr.json`) and not an input of the same command: `--overwrite` never
 deletes a folder of someone's files.
 
-One run at a time per output: `output_lock` holds an exclusive `fcntl.flock` on `.<name>.lock` next
-to the output for the life of the run (the kernel drops it when the process dies, so a lock left by
-a killed run is simply taken over); a second run is refused with the holder's PID.
+One run at a time per output: `OutputLock` holds an exclusive `fcntl.flock` on `.<name>.lock` next
+to the output for the life of the run and removes it at the end (the kernel drops the lock when the
+process dies, so a lock file left by a killed run is simply taken over); a second run is refused
+with the holder's PID.
 
 Writing runs in a background process by default (`AppenderProcess`), overlapping LeRobot's
 per-episode video encoding and statistics with the simulation of the next episode.
@@ -78,22 +79,30 @@ class OutputLock:
         path = Path(path).resolve()
         self.file = path.parent / f".{path.name}.lock"
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.file, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+        while True:
+            fd = os.open(self.file, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                raise OutputInUseError(f"{path} is in use by PID {holder} (another {what} is writing it; "
+                                       f"lock {self.file}): wait for it to finish") from None
+            try:  # the holder we waited on may have removed the file meanwhile: lock the one on disk
+                if os.stat(self.file).st_ino == os.fstat(fd).st_ino:
+                    break
+            except FileNotFoundError:
+                pass
             os.close(fd)
-            raise OutputInUseError(f"{path} is in use by PID {holder} (another {what} is writing it; "
-                                   f"lock {self.file}): wait for it to finish") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._fd = fd
 
     def release(self) -> None:
+        """Remove the lock file and drop the lock (a killed holder leaves the file: the next run takes it)."""
         if self._fd is not None:
             with contextlib.suppress(OSError):
-                os.ftruncate(self._fd, 0)
+                os.unlink(self.file)  # while still held, so no one can be holding the unlinked file
             os.close(self._fd)  # closing the descriptor drops the flock
             self._fd = None
 

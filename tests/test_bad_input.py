@@ -118,6 +118,7 @@ def test_a_second_run_on_the_same_output_is_refused_while_the_first_runs(tmp_pat
             first.kill()
     assert first.returncode == 0, err
     assert len(read_episode_table(out)) == 1
+    assert not lock.exists(), "a finished run removes its lock file"
 
 
 def test_a_staging_folder_without_a_plan_gets_one_clear_advice(tmp_path, capsys):
@@ -187,6 +188,7 @@ def test_kill_9_of_a_conversion_takes_its_writer_along_and_resume_takes_over_the
     assert lock.exists() and lock.read_text().strip() == str(proc.pid), "a stale lock is left, as after a crash"
     assert cli_main(_convert_cmd(out, "--resume", episodes=3)[3:]) == 0
     assert len(read_episode_table(out)) == 3
+    assert not lock.exists()
 
 
 # -- 7, 8, 9, index problems: the video source ---------------------------------------------------------
