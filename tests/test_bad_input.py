@@ -530,3 +530,43 @@ def test_a_checkpoint_for_another_task_is_flagged_for_train_ppo(tiny_model):
     cfg = load_config(tiny_model[0])  # pick-place stages, truth labels
     assert task_fit_warning("metaworld", "pick-place-v3", cfg) is None
     assert "another task" in task_fit_warning("metaworld", TASK, cfg)
+
+
+# -- untested paths: the Mahalanobis fusion's arithmetic ---------------------------------------------------
+def test_fusion_follows_its_definition(tiny_model):
+    """p = g * p_reg + (1 - g) * nearest_progress with g = sigmoid(-kappa d), and p = 0 past eta."""
+    import dataclasses
+
+    import torch
+
+    from stdr_models.features import windows
+    from stdr_models.online import STDRReward
+
+    path, eps, _, _ = tiny_model
+    model = STDRReward.from_pretrained(path, device="cpu").model
+    w = torch.from_numpy(np.concatenate([windows(e.feats["plain"], model.config.window) for e in eps]))
+    base = model.config
+
+    def run(**kw):
+        model.config = dataclasses.replace(base, **kw)
+        with torch.no_grad():
+            return model.score(w)
+
+    try:
+        trusted = run(kappa=0.0, eta=1e9)  # g = 1/2 everywhere
+        nearest = run(kappa=1e9, eta=1e9)  # g = 0 wherever d > 0: the retrieved progress alone
+        d = trusted.distance
+        assert (d > 0).any() and torch.equal(trusted.stage, nearest.stage)
+        on = d > 0
+        torch.testing.assert_close(trusted.progress[on], 0.5 * trusted.progress_reg[on] + 0.5 * nearest.progress[on])
+        assert not torch.allclose(trusted.progress[on], trusted.progress_reg[on]), "retrieval must matter here"
+        cut = float(d.median())
+        gated = run(kappa=0.0, eta=cut)
+        assert (gated.progress[d > cut] == 0).all()
+        assert torch.equal(gated.progress[d <= cut], trusted.progress[d <= cut])
+        k = float(model.k_eff)
+        torch.testing.assert_close(gated.reward[d > cut], (gated.stage[d > cut].float() / k).clamp(0, 1))
+        plain = run(use_ood_gates=False)
+        torch.testing.assert_close(plain.progress, plain.progress_reg)
+    finally:
+        model.config = base
