@@ -570,3 +570,15 @@ def test_fusion_follows_its_definition(tiny_model):
         torch.testing.assert_close(plain.progress, plain.progress_reg)
     finally:
         model.config = base
+
+
+def test_a_lerobot_copy_never_replaces_or_nests_in_its_source(button_dataset, tmp_path, capsys):
+    import shutil
+
+    src = tmp_path / "src"
+    shutil.copytree(button_dataset, src)
+    before = sorted(str(p.relative_to(src)) for p in src.rglob("*"))
+    for out, message in ((src, "is an input"), (src / "copy", "inside the dataset"), (tmp_path, "holding the input")):
+        assert cli_main(["convert", "lerobot", str(src), "--out", str(out), "--overwrite"]) == 2
+        assert message in capsys.readouterr().err
+    assert sorted(str(p.relative_to(src)) for p in src.rglob("*")) == before

@@ -30,6 +30,8 @@ def copy_lerobot(src: Path, out: Path, *, kind: str = "expert", overwrite: bool 
         raise ValueError(f"{src}: LeRobot dataset version {version}; only v2.1 (converted) and v3.0 are supported")
     if kind not in C.EPISODE_KINDS:
         raise ValueError(f"--kind must be one of {', '.join(C.EPISODE_KINDS)}, got {kind!r}")
+    if Path(out).resolve() != src and Path(out).resolve().is_relative_to(src):
+        raise ValueError(f"--out {out} is inside the dataset {src} it copies: choose a folder outside it")
     writer = StagedDatasetWriter(out, {"platform": "lerobot", "source": str(src), "kind": kind},
                                  overwrite=overwrite, resumable=False, inputs=(src,))
     try:
