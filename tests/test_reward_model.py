@@ -165,7 +165,7 @@ def test_loading_with_a_mismatched_configuration_is_an_error(tiny_model, tmp_pat
     cfg.grasp_stage = None
     with pytest.raises(ValueError, match="does not fit"):
         STDRRewardModel.from_pretrained(path, config=cfg)
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(ValueError, match="is not an STDR checkpoint: no model.safetensors"):
         STDRRewardModel.from_pretrained(tmp_path, config=load_config(path))
 
 
