@@ -37,7 +37,7 @@ class Args:
     steps: int | None = None  # overrides epochs
     batch_size: int = 64
     learning_rate: float = 1e-3
-    consistency: bool = True  # encode weak/strong augmented views for L_cons (3x encoding)
+    consistency: bool = True  # encode a bank of weak/strong augmented views for L_cons (5x encoding)
     use_stage: bool = True
     use_progress: bool = True
     use_grasp_gate: bool = True
@@ -76,6 +76,32 @@ def load_negatives(path: Path, camera: str, size: int, encoder: str, pretrained:
     return failed
 
 
+def resolve_grasp_stage(root: Path, meta: dict, names: list[str], labels: str) -> int | None:
+    """The grasp gate's stage for these labels, printed with where it came from. Annotator stages
+    map onto the task's by index when K agrees (labels are monotone from stage 0, so stage i is the
+    task's stage i), whatever their names; otherwise the annotator's own grasp stage (the proprio
+    annotators take it from the gripper's close event). The gate is off, and said to be, when no
+    grasp stage is known or the dataset has no grasp labels."""
+    from stdr_data import contract as C
+    from stdr_data.annotate.apply import has_feature
+
+    task_names = meta.get("stage_names") or []
+    active = meta.get("active_labels", {})
+    if labels == "truth" or (task_names and len(names) == len(task_names)):
+        stage, source = meta.get("grasp_stage"), "the task's definition"
+    else:
+        stage, source = active.get("grasp_stage"), f"the {active.get('annotator')} annotation"
+    if stage is None:
+        print(f"grasp gate: off ({root}: no grasp stage in {source})")
+        return None
+    if not (has_feature(root, C.GRASP) or has_feature(root, C.TRUTH_GRASP)):
+        print(f"grasp gate: off ({root} has no grasp labels: no '{C.GRASP}' or '{C.TRUTH_GRASP}' column)")
+        return None
+    grasp_from = active.get("grasp_source", C.TRUTH_GRASP) if has_feature(root, C.GRASP) else C.TRUTH_GRASP
+    print(f"grasp gate: on, stage {stage} ({names[stage]}, from {source}; grasp labels from {grasp_from})")
+    return int(stage)
+
+
 def build_config(args: Args, device: str):
     """The STDRConfig for `args.dataset` (its camera, size, label names, grasp stage): (cfg, camera, size)."""
     from stdr_data import contract as C
@@ -97,7 +123,7 @@ def build_config(args: Args, device: str):
         if "stage_names" not in active:
             raise SystemExit(f"{args.dataset} has no active labels: run `stdr-data annotate` or pass --labels truth")
         names, label_source = active["stage_names"], active["annotator"]
-    grasp_stage = meta.get("grasp_stage") if names == meta.get("stage_names") else None
+    grasp_stage = resolve_grasp_stage(args.dataset, meta, list(names), args.labels)
     dim = FrozenEncoder(args.encoder, pretrained=not args.random_encoder).spec.dim
     cfg = STDRConfig(encoder=args.encoder, encoder_pretrained=not args.random_encoder, camera=camera,
                      image_size=size, window=args.window, stage_names=list(names), grasp_stage=grasp_stage,

@@ -5,7 +5,7 @@
     stdr-data convert kitchen --minari D4RL/kitchen/complete-v2 --out DIR
     stdr-data convert kitchen --tasks microwave --episodes 30 --negatives 5 --out DIR   # scripted experts
     stdr-data info DIR
-    stdr-data annotate DIR --annotator {vlm,oracle,changepoint,sarm} [--vlm-url URL --model NAME]
+    stdr-data annotate DIR --annotator {vlm,oracle,changepoint,proprio,visual+proprio,sarm} [--vlm-url URL --model NAME]
     stdr-data annotate-eval DIR [DIR ...] [--annotation NAME] [--out report.json]
 """
 
@@ -58,6 +58,12 @@ def _add_convert(sub) -> None:
     mw.add_argument("--camera", action="append", default=None,
                     help="camera name; repeat or comma-separate for several (default: corner)")
     _add_simulator_args(mw, horizon="env's 500", tail=10, negative_length=100)
+    mw.add_argument("--failures", type=int, default=0,
+                    help="scripted near-miss failures per failure kind (stored as kind 'failure', own seeds)")
+    mw.add_argument("--failure-kinds", default=None,
+                    help="comma-separated, from stop-early, miss-grasp, drop, wrong-goal, overshoot (default: "
+                         "the kinds that make sense for the task)")
+    mw.add_argument("--failure-length", type=int, default=100, help="frames per failure episode")
 
     ms = sources.add_parser("maniskill", help="ManiSkill 3 scripted experts + random rollouts (the maniskill extra)",
                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -105,10 +111,12 @@ def _run_convert_metaworld(args) -> int:
     # Every check that can fail happens here, before any episode is simulated.
     config = MetaWorldConfig(task=args.task, cameras=_cameras(args.camera or ["corner"]), size=args.size,
                              horizon=args.horizon, tail=args.tail, negative_length=args.negative_length,
-                             max_retries=args.max_retries)
+                             max_retries=args.max_retries, failure_length=args.failure_length)
+    kinds = tuple(k.strip() for k in args.failure_kinds.split(",") if k.strip()) if args.failure_kinds else None
     out = convert_metaworld(config, args.out, episodes=args.episodes, negatives=args.negatives, seed=args.seed,
                             resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
-                            progress=not args.no_progress, background_writer=not args.inline_writer)
+                            progress=not args.no_progress, background_writer=not args.inline_writer,
+                            failures=args.failures, failure_kinds=kinds)
     print(format_summary(dataset_summary(out)))
     return 0
 
@@ -182,8 +190,10 @@ def _add_annotate(sub) -> None:
     ann = sub.add_parser("annotate", help="write stage labels (stage_index + SARM episode columns)",
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ann.add_argument("dataset", type=Path)
-    ann.add_argument("--annotator", choices=["vlm", "oracle", "changepoint", "sarm"], required=True,
-                     help="sarm: import the subtask annotations of LeRobot's SARM annotation tool")
+    ann.add_argument("--annotator", choices=["vlm", "oracle", "changepoint", "proprio", "visual+proprio", "sarm"],
+                     required=True, help="proprio: gripper events + arm motion from the state/action (no VLM, "
+                     "no images); visual+proprio: joined with the frame embeddings; sarm: import the subtask "
+                     "annotations of LeRobot's SARM annotation tool")
     ann.add_argument("--name", default=None, help="name the annotation is kept under (default: the annotator's)")
     ann.add_argument("--camera", default=None, help="camera the annotator looks at (default: the first)")
     ann.add_argument("--k", type=int, default=None,
@@ -202,6 +212,11 @@ def _add_annotate(sub) -> None:
     vlm.add_argument("--backoff", type=float, default=1.0, help="first retry delay in seconds (doubles each time)")
     vlm.add_argument("--cache-dir", type=Path, default=None, help="response cache (default ~/.cache/stdr/vlm)")
     vlm.add_argument("--device", default="auto", help="transformers backend device")
+    pr = ann.add_argument_group("proprio")
+    pr.add_argument("--state-key", default=None,
+                    help="per-frame state feature (default: observation.state, columns named per platform)")
+    pr.add_argument("--gripper-index", type=int, default=None,
+                    help="column of the state holding the gripper opening (robots outside the registry)")
     cp = ann.add_argument_group("changepoint")
     cp.add_argument("--encoder", default="efficientnet-lite0")
     cp.add_argument("--max-frames", type=int, default=64, help="frames embedded per episode")

@@ -36,6 +36,7 @@ EPISODE_SEED = "stdr/seed"
 EPISODE_RETRIES = "stdr/retries"
 EPISODE_SUCCESS = "stdr/success"
 EPISODE_ANNOTATOR = "stdr/annotator"
+EPISODE_FAILURE_KIND = "stdr/failure_kind"  # scripted near misses: stop-early, miss-grasp, ... ("" otherwise)
 
 # policy: rollouts of a learned policy (recipes.record_policy), the failed ones are hard negatives
 EpisodeKind = Literal["expert", "random", "failure", "policy"]

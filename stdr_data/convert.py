@@ -18,16 +18,22 @@ from stdr_data.sources.metaworld import PLATFORM, ROBOT_TYPE, MetaWorldConfig, M
 from stdr_data.writer import AppenderProcess, StagedDatasetWriter, write_json_atomic
 
 
-def episode_plan(episodes: int, negatives: int, policy_episodes: int = 0) -> list[tuple[str, str, int]]:
-    """(shard name, kind, slot) for every episode, in dataset order: experts, random rollouts, then
-    rollouts of a given policy. A dataset of policy rollouts alone (no experts) is allowed."""
+def episode_plan(episodes: int, negatives: int, policy_episodes: int = 0, failures: int = 0,
+                 failure_kinds: tuple[str, ...] = ()) -> list[tuple[str, str, int]]:
+    """(shard name, kind, slot) for every episode, in dataset order: experts, random rollouts,
+    rollouts of a given policy, then `failures` scripted near misses of each of `failure_kinds`
+    (kind "failure:<failure kind>"). A dataset of policy rollouts alone (no experts) is allowed."""
     if episodes < 0 or (episodes == 0 and policy_episodes == 0):
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     if negatives < 0 or policy_episodes < 0:
         raise ValueError(f"--negatives must be >= 0, got {negatives}")
+    if failures < 0:
+        raise ValueError(f"--failures must be >= 0, got {failures}")
     return ([(f"expert_{i:04d}", "expert", i) for i in range(episodes)]
             + [(f"random_{i:04d}", "random", i) for i in range(negatives)]
-            + [(f"policy_{i:04d}", "policy", i) for i in range(policy_episodes)])
+            + [(f"policy_{i:04d}", "policy", i) for i in range(policy_episodes)]
+            + [(f"failure_{k}_{i:04d}", f"failure:{k}", i) for k in (failure_kinds if failures else ())
+               for i in range(failures)])
 
 
 def _finish(spec, fps: float, source_meta: dict):
@@ -43,6 +49,7 @@ def _finish(spec, fps: float, source_meta: dict):
             columns.setdefault(C.EPISODE_RETRIES, {})[i] = int(rec["retries"])
             columns.setdefault(C.EPISODE_SUCCESS, {})[i] = bool(rec["success"])
             columns.setdefault(C.EPISODE_ANNOTATOR, {})[i] = "truth"
+            columns.setdefault(C.EPISODE_FAILURE_KIND, {})[i] = rec.get("failure_kind", "")
         write_episode_columns(root, columns)
 
         experts = [lab for rec, lab in zip(records.values(), labels, strict=True) if rec["kind"] == "expert"]
@@ -67,18 +74,29 @@ def _finish(spec, fps: float, source_meta: dict):
 def convert_metaworld(config: MetaWorldConfig, out: Path, *, episodes: int = 30, negatives: int = 5,
                       seed: int = 0, resume: bool = False, overwrite: bool = False,
                       vcodec: str | None = None, progress: bool = True, background_writer: bool = True,
-                      policy=None, policy_episodes: int = 0, policy_name: str | None = None) -> Path:
+                      policy=None, policy_episodes: int = 0, policy_name: str | None = None,
+                      failures: int = 0, failure_kinds: tuple[str, ...] | None = None) -> Path:
     """Record `episodes` successful expert demos and `negatives` random rollouts into a dataset at `out`
-    (and `policy_episodes` rollouts of `policy`, state -> action, named `policy_name` in the plan).
+    (and `policy_episodes` rollouts of `policy`, state -> action, named `policy_name` in the plan;
+    and `failures` scripted near misses of each of `failure_kinds`, default: every kind that makes
+    sense for the task, stored as kind "failure" with their truth stages and their own seeds).
 
     With `background_writer`, LeRobot writes each episode in a background process while the next one
     is simulated and rendered, so its per-episode encoding and statistics overlap with rendering.
     """
+    from stdr_data.sources.metaworld import failure_kinds as task_failure_kinds
+    from stdr_data.sources.simulator import check_failure_kinds
+
+    allowed = task_failure_kinds(config.task)
+    kinds = check_failure_kinds(failure_kinds or allowed, allowed, config.task) if failures else ()
     settings = {"platform": PLATFORM, **asdict(config), "cameras": list(config.cameras)}
+    if failures:
+        settings |= {"failures": failures, "failure_kinds": list(kinds)}
     return _convert(lambda: MetaWorldSource(config, policy=policy), settings, PLATFORM, ROBOT_TYPE, config, out,
                     episodes=episodes, negatives=negatives, seed=seed, resume=resume, overwrite=overwrite,
                     vcodec=vcodec, progress=progress, background_writer=background_writer,
-                    policy_episodes=policy_episodes, policy_name=policy_name)
+                    policy_episodes=policy_episodes, policy_name=policy_name, failures=failures,
+                    failure_kinds=kinds)
 
 
 def convert_maniskill(config, out: Path, *, episodes: int = 30, negatives: int = 5, seed: int = 0,
@@ -124,9 +142,10 @@ def convert_kitchen(config, out: Path, *, episodes: int = 30, negatives: int = 5
 
 def _convert(make_source, settings: dict, platform: str, robot_type: str, config, out: Path, *, episodes: int,
              negatives: int, seed: int, resume: bool, overwrite: bool, vcodec: str | None, progress: bool,
-             background_writer: bool, policy_episodes: int, policy_name: str | None) -> Path:
+             background_writer: bool, policy_episodes: int, policy_name: str | None, failures: int = 0,
+             failure_kinds: tuple[str, ...] = ()) -> Path:
     """Plan, record (journaled, resumable) and publish a simulator's episodes as a LeRobot dataset."""
-    plan = episode_plan(episodes, negatives, policy_episodes)
+    plan = episode_plan(episodes, negatives, policy_episodes, failures, failure_kinds)
     settings = {**settings, "episodes": episodes, "negatives": negatives, "seed": seed, "vcodec": vcodec}
     if policy_episodes:
         settings |= {"policy_episodes": policy_episodes, "policy": policy_name}
@@ -164,15 +183,21 @@ def _record_episodes(source, writer: StagedDatasetWriter, dataset: AppenderProce
     for name, kind, slot in bar:
         if name in done:
             rec = done[name]
-            dataset.append(writer.journal_dir / f"{name}.npz", kind, rec["seed"], task)
+            dataset.append(writer.journal_dir / f"{name}.npz", rec["kind"], rec["seed"], task)
             continue
         t0 = time.perf_counter()
-        episode = {"expert": source.expert_episode, "random": source.random_episode, "policy": source.policy_episode}
-        ep = episode[kind](seed, slot)
+        failure = kind.removeprefix("failure:") if kind.startswith("failure:") else None
+        if failure is not None:
+            ep = source.failure_episode(seed, slot, failure)
+        else:
+            episode = {"expert": source.expert_episode, "random": source.random_episode,
+                       "policy": source.policy_episode}
+            ep = episode[kind](seed, slot)
         kind = ep.kind  # a replayed demo that fails is stored as a failure
-        retries += ep.retries
+        retries += ep.retries if failure is None else 0
         record = {
             "kind": kind, "slot": slot, "seed": ep.seed, "retries": ep.retries, "success": ep.succeeded,
+            **({"failure_kind": failure} if failure is not None else {}),
             "length": len(ep),
             "segments": [[s.stage, s.start, s.end] for s in labels_to_segments(np.array(ep.truth_stage))],
             "grasp_frames": int(np.sum(ep.truth_grasp)),

@@ -12,17 +12,22 @@ from stdr_data import contract as C
 from stdr_data.episode_columns import read_episode_table
 
 
-def _stage_durations(table, prefix: str, names: list[str], kinds: list[str]) -> dict[str, float] | None:
+def _stage_durations(table, prefix: str, names: list[str], kinds: list[str],
+                     stored_names: list[str] | None = None) -> dict[str, float] | None:
+    """Mean frames per stage, counted by stage index: a segment named `stored_names[i]` (the
+    annotation's own names, e.g. stage_1..stage_K) counts for the task's stage `names[i]`."""
     cols = C.subtask_columns(prefix)
     if not all(c in table.columns for c in cols):
         return None
     rows = table[table[C.EPISODE_KIND].isin(kinds)] if C.EPISODE_KIND in table.columns else table
+    index = {n: i for i, n in enumerate(stored_names or names)}
     totals = {n: [] for n in names}
     for _, row in rows.iterrows():
         per_ep = dict.fromkeys(names, 0)
         for name, s, e in zip(row[cols[0]], row[cols[3]], row[cols[4]], strict=True):
-            if name in per_ep:
-                per_ep[name] += int(e) - int(s) + 1
+            i = index.get(name)
+            if i is not None and i < len(names):
+                per_ep[names[i]] += int(e) - int(s) + 1
         for n, v in per_ep.items():
             totals[n].append(v)
     return {n: float(np.mean(v)) if v else 0.0 for n, v in totals.items()}
@@ -64,7 +69,10 @@ def dataset_summary(root: Path) -> dict[str, Any]:
                                  if {C.EPISODE_KIND, C.EPISODE_SUCCESS} <= set(table.columns) else {}),
     }
     if names and kinds.get("expert"):
-        summary["mean_stage_frames_expert"] = _stage_durations(table, C.SPARSE_PREFIX, names, ["expert"])
+        active_names = stdr.get("active_labels", {}).get("stage_names")
+        shown = names if not active_names or len(active_names) == len(names) else active_names  # K differs: its own
+        summary["mean_stage_frames_expert"] = _stage_durations(table, C.SPARSE_PREFIX, shown, ["expert"],
+                                                               active_names)
         summary["mean_truth_stage_frames_expert"] = _stage_durations(table, C.TRUTH_PREFIX, names, ["expert"])
     return summary
 

@@ -2,7 +2,8 @@
 
 Everything the model needs to be rebuilt lives here and is saved as the checkpoint's config.json
 (LeRobot's layout: config.json + model.safetensors): the encoder and image size, the window L,
-the stages, the gates' thresholds chosen from data, the loss weights and the ablation switches.
+the stages, the gates' thresholds (delta calibrated from data, kappa and eta constants), the loss
+weights and the ablation switches.
 """
 
 from __future__ import annotations
@@ -44,14 +45,16 @@ class STDRConfig(RewardModelConfig):
     lambda_iso: float = 0.5
     lambda_cons: float = 0.1
     rank_margin: float = 0.05
+    rank_pairs: str = "segment"  # L_rank pairs i < j: from the whole stage segment, or "clip" (inside 8-frame clips)
     rewind_prob: float = 0.3  # share of progress clips played forward then partly backward
     vae_beta: float = 1e-3
-    vae_negative_margin: float = 2.0  # hinge pushing random-rollout windows' error above this (x expert mean)
+    # hinge pushing negative windows' reconstruction error above this: an absolute error on standardised features
+    vae_negative_margin: float = 2.0
 
-    # --- gates and fusion (chosen from data at training time, stored) -------------------------
-    delta: float = 1.0  # VAE reconstruction error above which the stage resets to 0
-    kappa: float = 1.0  # g = sigmoid(-kappa * d)
-    eta: float = 10.0  # Mahalanobis distance above which progress is 0
+    # --- gates and fusion (delta is set from data at training time; kappa and eta are constants) --
+    delta: float = 1.0  # VAE reconstruction error above which the stage resets to 0 (calibrated by training)
+    kappa: float = 1.0  # g = sigmoid(-kappa * d), a constant
+    eta: float = 10.0  # Mahalanobis distance above which progress is 0, a constant
     neighbours: int = 5  # k of the nearest-neighbour progress fallback
 
     # --- ablations ----------------------------------------------------------------------------
@@ -89,6 +92,8 @@ class STDRConfig(RewardModelConfig):
         for name in ("lambda_reg", "lambda_rank", "lambda_iso", "lambda_cons", "kappa", "eta", "delta"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.rank_pairs not in ("segment", "clip"):
+            raise ValueError(f"rank_pairs must be 'segment' or 'clip', got {self.rank_pairs!r}")
         if not 0 <= self.rewind_prob <= 1:
             raise ValueError(f"rewind_prob must be in [0, 1], got {self.rewind_prob}")
         if self.neighbours < 1:

@@ -1,9 +1,11 @@
 """Frame features of a dataset, computed once with a frozen encoder and cached on disk.
 
-The cache is keyed by the dataset's fingerprint, the encoder (and whether it is pretrained), the
-image size, the camera and the view: `plain` frames, plus the `weak` and `strong` augmentations the
-progress network's consistency loss compares. Training reads features from here; it never
-re-encodes a frame.
+The cache is keyed by the frames' content (`frames_fingerprint`: the camera's video files and
+where each episode sits in them, not the labels, so relabelling a dataset with `stdr-data annotate`
+re-encodes nothing), the encoder (and whether it is pretrained), the image size, the camera and the
+view: `plain` frames, plus the `weak` and `strong` augmentations the progress network's consistency
+loss compares (`weak1`, `strong1`, ...: more draws of them, a small bank). Training reads features
+from here; it never re-encodes a frame.
 """
 
 from __future__ import annotations
@@ -19,7 +21,15 @@ import numpy as np
 from stdr_data import contract as C
 
 AUGMENT_VERSION = "aug-v1"
-VIEWS = ("plain", "weak", "strong")
+CONSISTENCY_DRAWS = 2  # weak/strong pairs per frame in the bank L_cons samples from
+
+
+def consistency_views(draws: int = CONSISTENCY_DRAWS) -> tuple[str, ...]:
+    """("weak", "strong", "weak1", "strong1", ...): `draws` augmentation pairs of every frame."""
+    return tuple(f"{v}{d or ''}" for d in range(draws) for v in ("weak", "strong"))
+
+
+VIEWS = ("plain", *consistency_views())
 
 
 def default_cache_dir() -> Path:
@@ -47,6 +57,37 @@ def dataset_fingerprint(root: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def frames_fingerprint(root: Path, camera: str) -> str:
+    """Fingerprint of one camera's frames: its feature spec, its video files (size plus the first
+    and last 64 KiB) and each episode's place in them. Labels, episode columns and the other
+    per-frame data do not enter it. Image (non-video) features live in the data files, so they
+    fall back to the whole dataset's fingerprint."""
+    from stdr_data.episode_columns import read_episode_table
+
+    root = Path(root)
+    key = C.image_key(camera)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    feature = info["features"].get(key)
+    if feature is None or feature.get("dtype") != "video":
+        return dataset_fingerprint(root)
+    h = hashlib.sha256(json.dumps([key, feature, info.get("fps"), info.get("video_path")], sort_keys=True,
+                                  default=str).encode())
+    for f in sorted((root / "videos" / key).rglob("*")):
+        if f.is_file():
+            size = f.stat().st_size
+            h.update(f"{f.relative_to(root)}:{size}".encode())
+            with open(f, "rb") as fh:
+                h.update(fh.read(65536))
+                if size > 65536:
+                    fh.seek(-65536, os.SEEK_END)
+                    h.update(fh.read(65536))
+    table = read_episode_table(root)
+    cols = ["episode_index", "length", *(f"videos/{key}/{c}" for c in ("chunk_index", "file_index",
+                                                                      "from_timestamp", "to_timestamp"))]
+    h.update(table[[c for c in cols if c in table.columns]].to_csv(index=False).encode())
+    return h.hexdigest()[:16]
+
+
 def augment(frames: np.ndarray, view: str, seed: int) -> np.ndarray:
     """Deterministic image augmentations (uint8 N x H x W x 3): weak = small shift + brightness,
     strong = random resized crop + colour jitter + noise."""
@@ -54,7 +95,11 @@ def augment(frames: np.ndarray, view: str, seed: int) -> np.ndarray:
 
     if view == "plain":
         return frames
-    rng = np.random.default_rng(seed)
+    base = view.rstrip("0123456789")
+    draw = int(view[len(base):] or 0)
+    # draw 0 keeps the seed of the single-pair cache (aug-v1); later draws are independent streams
+    rng = np.random.default_rng(seed if draw == 0 else [seed, draw])
+    view = base
     out = np.empty_like(frames)
     n, h, w, _ = frames.shape
     for i in range(n):
@@ -112,7 +157,7 @@ def encode_dataset(root: Path, *, encoder: str, pretrained: bool, image_size: in
     root = Path(root)
     cache = Path(cache_dir or default_cache_dir())
     cache.mkdir(parents=True, exist_ok=True)
-    fp = dataset_fingerprint(root)
+    fp = frames_fingerprint(root, camera)
     out: dict[str, dict[int, np.ndarray]] = {}
     todo = []
     for view in views:

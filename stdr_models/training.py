@@ -7,10 +7,13 @@ One optimiser over all parts, one loss per part, summed:
   reconstruction error above a margin (the paper's random-rollout negatives);
 - grasp gate: BCE on the `grasp` labels of expert frames;
 - progress (paper §III-C): on clips of consecutive frames inside one stage segment, conditioned on
-  the true stage: L_reg (MSE to t/(T_k - 1)), L_rank (margin ranking of later over earlier frames
-  of the same trajectory and stage), L_iso (penalty on steps against the target's direction),
-  L_cons (L1 between the weak and strong augmentations of the same frame). A share of the clips
-  is rewound ReWiND-style: played forward then partly backward, targets following the frames' true
+  the true stage: L_reg (MSE to t/(T_k - 1)), L_rank (margin ranking of a later over an earlier
+  frame i < j of the same trajectory and stage, the pairs drawn from anywhere in the segment, as
+  the paper takes them; `rank_pairs="clip"` keeps the old pairs inside the 8-frame clips, at most
+  7 frames apart, which in long segments cannot meet the margin and fight L_reg), L_iso (penalty
+  on steps against the target's direction), L_cons (L1 between a weak and a strong augmentation
+  of the same frame, drawn each step from a small cached bank of pairs). A share of the clips is
+  rewound ReWiND-style: played forward then partly backward, targets following the frames' true
   progress, so L_iso asks the estimate to fall where the clip plays backward.
 After training: delta is the geometric mean of the experts' 99th-percentile VAE error and the
 negatives' median error, and at least twice the former (3x without negatives), so held-out demos do
@@ -86,6 +89,9 @@ def train_stdr(cfg: STDRConfig, episodes: list[EpisodeData], *, device: str = "c
     if cfg.use_stage and any(e.stage is None for e in experts):
         raise ValueError("expert episodes have no stage labels: annotate the dataset first (stdr-data annotate)")
     want_cons = cfg.lambda_cons > 0 and all({"weak", "strong"} <= set(e.feats) for e in experts)
+    # the bank of augmentation pairs every expert has (weak/strong, weak1/strong1, ...)
+    draws = [d for d in range(16) if all({f"weak{d or ''}", f"strong{d or ''}"} <= set(e.feats) for e in experts)]
+    draws = draws[: next((i for i, d in enumerate(draws) if d != i), len(draws))]
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
 
@@ -105,8 +111,9 @@ def train_stdr(cfg: STDRConfig, episodes: list[EpisodeData], *, device: str = "c
     XN = torch.from_numpy(np.concatenate(neg_wins)).float() if neg_wins else None
     XA = ({v: torch.from_numpy(np.concatenate([windows((e.feats[v] - mean) / std, cfg.window) for e in experts]))
            .float() for v in ("weak", "strong")} if want_cons else None)
+    cons_views = [f"{v}{d or ''}" for d in draws for v in ("weak", "strong")] if want_cons else []
     norm = {v: [torch.from_numpy((e.feats[v] - mean) / std).float() for e in experts]
-            for v in (("plain", "weak", "strong") if want_cons else ("plain",))}
+            for v in ("plain", *cons_views)}
 
     model = STDRRewardModel(cfg).to(device)
     model.feat_mean.copy_(torch.from_numpy(mean))
@@ -161,14 +168,18 @@ def train_stdr(cfg: STDRConfig, episodes: list[EpisodeData], *, device: str = "c
             dt = tgt_t[:, 1:] - tgt_t[:, :-1]
             dp = p[:, 1:] - p[:, :-1]
             iso = F.relu(-dp * torch.sign(dt)).mean()
-            # ranking: every later/earlier pair of distinct targets inside the clip
-            later = tgt_t[:, :, None] > tgt_t[:, None, :] + 1e-6
-            margins = F.relu(cfg.rank_margin - (p[:, :, None] - p[:, None, :]))
-            rank = (margins * later).sum() / later.sum().clamp_min(1)
+            if cfg.rank_pairs == "clip":  # every later/earlier pair of distinct targets inside the clip
+                later = tgt_t[:, :, None] > tgt_t[:, None, :] + 1e-6
+                margins = F.relu(cfg.rank_margin - (p[:, :, None] - p[:, None, :]))
+                rank = (margins * later).sum() / later.sum().clamp_min(1)
+            else:  # pairs i < j from anywhere in the clip's stage segment of the same trajectory
+                rank = _segment_rank_loss(model, rng, [(i, int(stg[n][0])) for n, (i, _) in enumerate(clips)],
+                                          labels, norm["plain"], cfg.rank_margin, device)
             prog = cfg.lambda_reg * reg + cfg.lambda_rank * rank + cfg.lambda_iso * iso
             if want_cons:
-                fw = torch.stack([norm["weak"][i][torch.from_numpy(c)] for i, c in clips]).to(device)
-                fs = torch.stack([norm["strong"][i][torch.from_numpy(c)] for i, c in clips]).to(device)
+                d = draws[int(rng.integers(len(draws)))]
+                fw = torch.stack([norm[f"weak{d or ''}"][i][torch.from_numpy(c)] for i, c in clips]).to(device)
+                fs = torch.stack([norm[f"strong{d or ''}"][i][torch.from_numpy(c)] for i, c in clips]).to(device)
                 cons = (model.progress(fw, stg_t)[0] - model.progress(fs, stg_t)[0]).abs().mean()
                 prog = prog + cfg.lambda_cons * cons
                 logs["cons"] = cons.item()
@@ -183,6 +194,31 @@ def train_stdr(cfg: STDRConfig, episodes: list[EpisodeData], *, device: str = "c
     model.eval()
     stats = _calibrate(model, cfg, X, XN, labels, norm["plain"], device)
     return model, {"steps": total, "history": history, **stats}
+
+
+def _segment_rank_loss(model: STDRRewardModel, rng: np.random.Generator, picks: list[tuple[int, int]], labels,
+                       norm_plain, margin: float, device, pairs: int = CLIP) -> torch.Tensor:
+    """Margin ranking on `pairs` frame pairs i < j per (episode, stage) pick, drawn uniformly from
+    the whole stage segment (the whole trajectory when the discriminator is ablated)."""
+    early, late, stages, eps = [], [], [], []
+    for ep, stage in picks:
+        frames = np.flatnonzero(labels[ep][0] == stage)  # one contiguous segment: labels are monotone
+        if len(frames) < 2:
+            continue
+        ij = np.sort(np.stack([rng.choice(frames, 2, replace=False) for _ in range(pairs)]), axis=1)
+        early.append(ij[:, 0])
+        late.append(ij[:, 1])
+        stages.append(np.full(pairs, stage))
+        eps.append(np.full(pairs, ep))
+    if not early:
+        return torch.zeros((), device=device)
+    a, b, s, e = (np.concatenate(x) for x in (early, late, stages, eps))
+    fa = torch.stack([norm_plain[int(k)][int(t)] for k, t in zip(e, a, strict=True)]).to(device)
+    fb = torch.stack([norm_plain[int(k)][int(t)] for k, t in zip(e, b, strict=True)]).to(device)
+    st = torch.from_numpy(s).long().to(device)
+    pa, _ = model.progress(fa, st)
+    pb, _ = model.progress(fb, st)
+    return F.relu(margin - (pb - pa)).mean()
 
 
 @torch.no_grad()

@@ -36,8 +36,10 @@ def frame_table(root: Path, columns: list[str]):
 
 
 def write_labels(root: Path, labels: dict[int, np.ndarray], *, name: str, stage_names: list[str],
-                 info: dict) -> Path:
-    """Make `labels` (episode -> per-frame stage index) the dataset's active labels."""
+                 info: dict, grasp: dict[int, np.ndarray] | None = None) -> Path:
+    """Make `labels` (episode -> per-frame stage index) the dataset's active labels. `grasp`
+    (episode -> per-frame bool, e.g. from the gripper) becomes the `grasp` column; without it,
+    `truth.grasp` is copied where a simulator made the data."""
     from lerobot.datasets.dataset_tools import modify_features
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -61,9 +63,19 @@ def write_labels(root: Path, labels: dict[int, np.ndarray], *, name: str, stage_
 
     src = LeRobotDataset(f"local/{root.name}", root=root)
     add = {C.STAGE: (stage.reshape(-1, 1), {"dtype": "int64", "shape": [1], "names": None})}
-    if C.TRUTH_GRASP in frames.columns:
-        grasp = np.stack(frames[C.TRUTH_GRASP].to_numpy()).reshape(-1, 1).astype(bool)
-        add[C.GRASP] = (grasp, {"dtype": "bool", "shape": [1], "names": None})
+    if grasp is not None:
+        held = np.zeros(len(frames), dtype=bool)
+        for ep, g in grasp.items():
+            rows = np.flatnonzero(frames["episode_index"].to_numpy() == ep)
+            if len(rows) != len(g):
+                raise ValueError(f"{root}: episode {ep} has {len(rows)} frames but {len(g)} grasp labels")
+            held[rows[np.argsort(frames['frame_index'].to_numpy()[rows])]] = np.asarray(g, dtype=bool)
+        add[C.GRASP] = (held.reshape(-1, 1), {"dtype": "bool", "shape": [1], "names": None})
+        info = {**info, "grasp_source": info.get("grasp_labels", "annotator")}
+    elif C.TRUTH_GRASP in frames.columns:
+        held = np.stack(frames[C.TRUTH_GRASP].to_numpy()).reshape(-1, 1).astype(bool)
+        add[C.GRASP] = (held, {"dtype": "bool", "shape": [1], "names": None})
+        info = {**info, "grasp_source": C.TRUTH_GRASP}
     remove = [k_ for k_ in (C.STAGE, C.GRASP) if k_ in src.meta.features]
     staging = root.parent / f".{root.name}.annotating"
     stripped = root.parent / f".{root.name}.unlabelled"

@@ -67,6 +67,70 @@ def sarm_labels(root: Path, table, experts: list[int]) -> tuple[dict[int, np.nda
     return labels, stage_names
 
 
+def task_stage_names(meta: dict, k: int) -> list[str]:
+    """The task's stage names when the annotation has the task's K (stage i is the task's stage i:
+    labels are monotone from stage 0), else stage_1..stage_K."""
+    names = meta.get("stage_names") or []
+    return list(names) if len(names) == k else [f"stage_{i + 1}" for i in range(k)]
+
+
+def _state_key(root: Path, args: Namespace) -> str | None:
+    from stdr_data.annotate.apply import has_feature
+
+    key = getattr(args, "state_key", None) or C.STATE
+    return key if has_feature(root, key) else None
+
+
+def proprio_labels(root: Path, args: Namespace, meta: dict, table, experts: list[int]):
+    """(labels of the experts, grasp labels of every episode, info) from the gripper and arm signals
+    (`visual+proprio`: joined with the frame embeddings)."""
+    from tqdm import tqdm
+
+    from stdr_data.annotate.apply import frame_table, has_feature
+    from stdr_data.annotate.proprio import ProprioAnnotator, VisualFeatures, grasp_labels, layout_for, signals
+
+    k = args.k or meta.get("num_stages")
+    if not k:
+        raise ValueError(f"{root}: the dataset has no task definition to take K from; pass --k")
+    layout = layout_for(meta.get("platform"), state_key=getattr(args, "state_key", None),
+                        gripper_index=getattr(args, "gripper_index", None))
+    cols = [layout.state_key] + ([C.ACTION] if has_feature(root, C.ACTION) else [])
+    df = frame_table(root, cols)
+    visual = None
+    if args.annotator == "visual+proprio":
+        from stdr_data.annotate.frames import DatasetFrames
+
+        visual = VisualFeatures(DatasetFrames(root, args.camera), encoder=args.encoder, max_frames=args.max_frames)
+    ann = ProprioAnnotator(int(k), layout, visual=visual)
+    labels: dict[int, np.ndarray] = {}
+    grasp: dict[int, np.ndarray] = {}
+    grasp_starts: list[int] = []
+    for ep, g in tqdm(df.groupby("episode_index"), desc=args.annotator, unit="ep"):
+        ep = int(ep)
+        g = g.sort_values("frame_index")
+        state = np.stack(g[layout.state_key].to_numpy())
+        action = np.stack(g[C.ACTION].to_numpy()) if C.ACTION in g.columns else None
+        if ep in experts:
+            labels[ep], details = ann.segment(ep, state, action)
+            held = details["grasp"]
+            close = [t for t in details["events"] if held is not None and t < len(held)]
+            if close:  # the stage the first close event starts (the grasp stage when K agrees)
+                grasp_starts.append(int(labels[ep][close[0]]))
+        else:
+            held = grasp_labels(signals(state, action, layout))
+        if held is not None:
+            grasp[ep] = held
+    info = {**ann.info()}
+    if visual is not None:
+        info["camera"] = visual.frames.camera
+    if len(grasp) == len(table.index):
+        info["grasp_labels"] = f"gripper ({layout.state_key}[{layout.gripper_index}] / action command)"
+        if grasp_starts:
+            values, counts = np.unique(grasp_starts, return_counts=True)
+            info["grasp_stage"] = int(values[np.argmax(counts)])
+    return labels, (grasp if len(grasp) == len(table.index) else None), info
+
+
 def annotate_dataset(args: Namespace) -> dict:
     root = Path(args.dataset)
     if not (root / "meta" / "info.json").exists():
@@ -77,6 +141,7 @@ def annotate_dataset(args: Namespace) -> dict:
     experts = [int(e) for e in table.index if kinds is None or kinds[e] == "expert"]
     name = args.name or args.annotator
     report: dict = {"dataset": str(root), "annotator": args.annotator, "name": name, "experts": len(experts)}
+    grasp: dict[int, np.ndarray] | None = None  # grasp labels from the gripper (else truth.grasp is copied)
 
     if args.annotator == "oracle":
         truth = named_labels(root, "truth")
@@ -87,10 +152,22 @@ def annotate_dataset(args: Namespace) -> dict:
     elif args.annotator == "sarm":
         labels, stage_names = sarm_labels(root, table, experts)
         info = {"annotator": "sarm", "source": "episode columns sparse_subtask_* (or legacy subtask_*)"}
-    elif args.annotator == "changepoint":
+    elif args.annotator in ("proprio", "visual+proprio") and _state_key(root, args) is not None:
+        labels, grasp, info = proprio_labels(root, args, meta, table, experts)
+        stage_names = task_stage_names(meta, info["k"])
+        if info.get("grasp_stage") is not None:
+            report["grasp_stage"] = info["grasp_stage"]
+    elif args.annotator in ("changepoint", "proprio", "visual+proprio"):
         from stdr_data.annotate.frames import DatasetFrames
         from stdr_data.annotate.offline import ChangePointAnnotator
 
+        if args.annotator != "changepoint":
+            key = getattr(args, "state_key", None) or C.STATE
+            note = (f"{root} has no '{key}' column: the {args.annotator} annotator fell back to the visual "
+                    "change-point annotator (pass --state-key for a dataset that names its state otherwise)")
+            log.warning(note)
+            print(f"note: {note}")
+            report["note"] = note
         k = args.k or meta.get("num_stages")
         if not k:
             raise ValueError(f"{root}: the dataset has no task definition to take K from; pass --k")
@@ -99,8 +176,10 @@ def annotate_dataset(args: Namespace) -> dict:
         from tqdm import tqdm
 
         labels = {e: ann.segment(frames, e) for e in tqdm(experts, desc="changepoint", unit="ep")}
-        stage_names = [f"stage_{i + 1}" for i in range(int(k))]
+        stage_names = task_stage_names(meta, int(k))
         info = {**ann.info(), "camera": frames.camera}
+        if args.annotator != "changepoint":
+            info |= {"requested": args.annotator, "fallback": "changepoint (no state)"}
     else:
         from stdr_data.annotate.frames import DatasetFrames
         from stdr_data.annotate.vlm import EpisodeRequest, ResponseCache, VLMAnnotator, VLMSettings, default_cache_dir
@@ -117,12 +196,12 @@ def annotate_dataset(args: Namespace) -> dict:
         finally:
             backend.close()
         report |= vlm_report
-        stage_names = [f"stage_{i + 1}" for i in range(vlm_report["k"])]
+        stage_names = task_stage_names(meta, vlm_report["k"])
         info = {**ann.info(), "camera": frames.camera, "k": vlm_report["k"],
                 "reference_counts": vlm_report["reference_counts"], "reconciled": vlm_report["reconciled"]}
 
     for e in table.index:  # negatives: stage 0 throughout
         labels.setdefault(int(e), np.zeros(int(table.loc[e, "length"]), dtype=np.int64))
-    write_labels(root, labels, name=name, stage_names=stage_names, info=info)
+    write_labels(root, labels, name=name, stage_names=stage_names, info=info, grasp=grasp)
     report |= {"k": len(stage_names), "stage_names": stage_names}
     return report

@@ -51,6 +51,7 @@ class MetaWorldConfig:
     tail: int = 10  # frames recorded after the first success
     negative_length: int = 100  # frames per random rollout
     max_retries: int = 20  # failed expert attempts allowed per slot before giving up
+    failure_length: int = 100  # frames per scripted near-miss failure
 
     def __post_init__(self) -> None:
         check_task(self.task)
@@ -58,7 +59,7 @@ class MetaWorldConfig:
         if not self.cameras:
             raise ValueError("at least one camera is needed")
         for name, value in (("tail", self.tail), ("negative_length", self.negative_length),
-                            ("max_retries", self.max_retries)):
+                            ("max_retries", self.max_retries), ("failure_length", self.failure_length)):
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
 
@@ -90,6 +91,71 @@ def make_randomising_env(task: str):
     env._freeze_rand_vec = False
     env.seeded_rand_vec = True
     return gym_env
+
+
+# Experts that read the goal from the observation's last three entries (metaworld.policies); the
+# others go where the object is (obs[4:7]).
+GOAL_READING_TASKS = ("pick-place-v3", "stick-push-v3", "peg-insert-side-v3", "coffee-push-v3")
+
+
+def failure_kinds(task: str) -> tuple[str, ...]:
+    """The near misses that make sense on `task`. Grasp tasks: stop-early, miss-grasp, drop,
+    wrong-goal; the others: stop-early, wrong-goal. No overshoot on MetaWorld: every path past a
+    goal crosses MetaWorld's success region first (and a pressed button or opened drawer pushed
+    further still counts as success), so it never makes an unsuccessful episode."""
+    spec = stage_spec(task)
+    if spec.grasp_stage is not None:
+        return ("stop-early", "miss-grasp", "drop", "wrong-goal")
+    return ("stop-early", "wrong-goal")
+
+
+class NearMiss:
+    """The scripted expert, perturbed into one kind of near miss (the episodes a learning agent
+    produces, where reward hacking lives). Reads the truth stage to know when to act.
+
+    - stop-early: the expert until it has been a few frames in a random stage 1..K-1, then the arm
+      holds still (the gripper keeps its last command, so a held object stays held);
+    - miss-grasp: the gripper never closes: the arm reaches and comes away empty;
+    - drop: the expert until a few frames after the grasp stage, then the gripper opens for good;
+    - wrong-goal: the expert is shown a goal (goal-reading tasks: 12-20 cm off) or an object
+      position (the others: 6-10 cm off) that is not the real one: it carries / works elsewhere.
+    """
+
+    def __init__(self, kind: str, task: str, expert, spec: StageSpec, rng: np.random.Generator) -> None:
+        self.kind, self.expert, self.spec = kind, expert, spec
+        self.stop_stage = int(rng.integers(1, spec.num_stages)) if spec.num_stages > 1 else 0
+        self.delay = int(rng.integers(0, 8))
+        self.drop_delay = int(rng.integers(2, 12))
+        angle = rng.uniform(0, 2 * np.pi)
+        goal_reading = task in GOAL_READING_TASKS
+        radius = rng.uniform(0.12, 0.20) if goal_reading else rng.uniform(0.06, 0.10)
+        self.offset = np.array([np.cos(angle), np.sin(angle), 0.0]) * radius
+        self.slice = slice(-3, None) if goal_reading else slice(4, 7)
+        self._since: int | None = None
+        self._last_grip = -1.0
+
+    def __call__(self, obs: np.ndarray, stage: int) -> np.ndarray:
+        if self.kind == "wrong-goal":
+            seen = obs.copy()
+            seen[self.slice] = seen[self.slice] + self.offset
+            return self.expert.get_action(seen)
+        action = np.asarray(self.expert.get_action(obs), dtype=np.float32).copy()
+        if self.kind == "miss-grasp":
+            action[3] = -1.0
+        elif self.kind == "drop":
+            g = self.spec.grasp_stage
+            if g is not None and stage > g:
+                self._since = 0 if self._since is None else self._since + 1
+            if self._since is not None and self._since >= self.drop_delay:
+                action[3] = -1.0
+        elif self.kind == "stop-early":
+            if stage >= self.stop_stage:
+                self._since = 0 if self._since is None else self._since + 1
+            if self._since is not None and self._since >= self.delay:
+                action[:3] = 0.0
+                action[3] = self._last_grip
+        self._last_grip = float(action[3])
+        return action
 
 
 class MetaWorldTaskEnv(gym.Wrapper):
@@ -181,13 +247,22 @@ class MetaWorldSource(SimulatorSource):
         """Reset to the initial configuration drawn from `seed`; returns the observation."""
         return seeded_reset(self.env, seed)
 
-    def rollout(self, kind: str, seed: int, render: bool = True) -> Episode:
-        """Record one episode of `kind`, as long as `EpisodeLength` says (`render=False`: no frames)."""
+    def rollout(self, kind: str, seed: int, render: bool = True, failure: str | None = None) -> Episode:
+        """Record one episode of `kind`, as long as `EpisodeLength` says (`render=False`: no frames);
+        kind "failure" is the scripted near miss `failure` (see `NearMiss`)."""
         cfg = self.config
         length = EpisodeLength(kind, horizon=self.horizon, tail=cfg.tail, negative_length=cfg.negative_length,
-                               has_policy=self.policy is not None, source="MetaWorldSource")
+                               has_policy=self.policy is not None, source="MetaWorldSource",
+                               failure_length=cfg.failure_length)
         obs = self.reset(seed)
-        if kind == "expert":
+        near_miss = None
+        if kind == "failure":
+            if failure not in failure_kinds(cfg.task):
+                raise ValueError(f"failure kind {failure!r} makes no sense for {cfg.task}; its kinds: "
+                                 f"{', '.join(failure_kinds(cfg.task))}")
+            near_miss = NearMiss(failure, cfg.task, self.expert, self.spec, np.random.default_rng(seed))
+            policy = None
+        elif kind == "expert":
             policy: Callable[[np.ndarray], np.ndarray] = self.expert.get_action
         elif kind == "random":
             rng = np.random.default_rng(seed)
@@ -207,7 +282,8 @@ class MetaWorldSource(SimulatorSource):
             warnings.simplefilter("ignore")  # the experts warn when their gains saturate the action
             for t in range(length.max_frames):
                 images = self.renderer.render(self.env.data) if render else {}
-                action = np.clip(np.asarray(policy(obs), dtype=np.float32), -1.0, 1.0)
+                chosen = near_miss(obs, stage) if near_miss is not None else policy(obs)
+                action = np.clip(np.asarray(chosen, dtype=np.float32), -1.0, 1.0)
                 next_obs, reward, _, _, info = self.env.step(action)
                 ep.add(images, obs, action, float(reward), bool(info["success"]), stage, probe.grasp)
                 probe = self._probes.read()

@@ -11,13 +11,32 @@ import numpy as np
 
 from stdr_data.sources.episode import Episode
 
-_KIND_CODES = {"expert": 0, "random": 1, "policy": 2}
+_KIND_CODES = {"expert": 0, "random": 1, "policy": 2, "failure": 3}
+# Scripted near misses (the episodes a learning agent produces; see MetaWorldSource.rollout)
+FAILURE_KINDS: tuple[str, ...] = ("stop-early", "miss-grasp", "drop", "wrong-goal", "overshoot")
 
 
-def episode_seed(base_seed: int, kind: str, slot: int, retry: int = 0) -> int:
-    """A seed for one episode attempt, independent of every other attempt's."""
-    seq = np.random.SeedSequence([base_seed, _KIND_CODES[kind], slot, retry])
+def episode_seed(base_seed: int, kind: str, slot: int, retry: int = 0, variant: int | None = None) -> int:
+    """A seed for one episode attempt, independent of every other attempt's (a failure kind's
+    episodes have their own stream, `variant`: the kind's index in FAILURE_KINDS)."""
+    entropy = [base_seed, _KIND_CODES[kind], slot, retry] + ([] if variant is None else [variant])
+    seq = np.random.SeedSequence(entropy)
     return int(seq.generate_state(1, dtype=np.uint32)[0])
+
+
+def check_failure_kinds(kinds, allowed: tuple[str, ...], task: str) -> tuple[str, ...]:
+    """`--failure-kinds` as a tuple, refused when a kind is unknown or makes no sense for `task`."""
+    kinds = tuple(kinds)
+    unknown = [k for k in kinds if k not in FAILURE_KINDS]
+    if unknown:
+        raise ValueError(f"--failure-kinds: unknown kind(s) {unknown}; known: {', '.join(FAILURE_KINDS)}")
+    unfit = [k for k in kinds if k not in allowed]
+    if unfit:
+        raise ValueError(f"--failure-kinds: {', '.join(unfit)} make(s) no sense for {task}; its kinds: "
+                         f"{', '.join(allowed)}")
+    if not kinds or len(set(kinds)) != len(kinds):
+        raise ValueError(f"--failure-kinds must be distinct kinds, got {list(kinds)}")
+    return kinds
 
 
 class ExpertFailed(RuntimeError):
@@ -30,9 +49,11 @@ class EpisodeLength:
     horizon); policy rollouts at success (as in RL) or the horizon."""
 
     def __init__(self, kind: str, *, horizon: int, tail: int, negative_length: int, has_policy: bool,
-                 source: str) -> None:
+                 source: str, failure_length: int | None = None) -> None:
         if kind == "expert":
             self.max_frames, self.tail = horizon, tail
+        elif kind == "failure":  # near misses run their full length (they must never succeed)
+            self.max_frames, self.tail = min(failure_length or horizon, horizon), None
         elif kind == "random":
             self.max_frames, self.tail = min(negative_length, horizon), None
         elif kind == "policy":
@@ -69,6 +90,18 @@ class SimulatorSource:
 
     def random_episode(self, base_seed: int, slot: int) -> Episode:
         return self.rollout("random", episode_seed(base_seed, "random", slot))
+
+    def failure_episode(self, base_seed: int, slot: int, failure: str) -> Episode:
+        """A scripted near miss of kind `failure` that does not succeed; attempts that succeed anyway
+        (the perturbation did not matter for that configuration) are retried with the next seed."""
+        variant = FAILURE_KINDS.index(failure)
+        for retry in range(self.config.max_retries + 1):
+            ep = self.rollout("failure", episode_seed(base_seed, "failure", slot, retry, variant), failure=failure)
+            if not ep.succeeded:
+                ep.retries = retry
+                return ep
+        raise ExpertFailed(f"{self.config.task}: {self.config.max_retries + 1} scripted '{failure}' failures in a "
+                           f"row succeeded anyway (slot {slot}); that kind does not make a near miss on this task")
 
     def policy_episode(self, base_seed: int, slot: int) -> Episode:
         return self.rollout("policy", episode_seed(base_seed, "policy", slot))
