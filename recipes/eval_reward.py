@@ -2,6 +2,11 @@
 value-order correlation (Spearman of reward with time on expert episodes) and AUROC separating
 expert from random/failed episodes by mean reward. Prints and saves JSON + a PNG of reward curves.
 
+On scripted near misses (`stdr-data convert metaworld --failures N`), `near_miss_report` adds, per
+failure kind: AUROC expert vs that kind by mean and by final reward, the reward the failures reach
+in their furthest truth stage (beside the experts' in the same stage), and the hacking exposure:
+the share of failure frames the model scores above their truth stage.
+
     python -m recipes.eval_reward --checkpoint checkpoints/pick-place --dataset data/pick-place-heldout
 
 Stage accuracy is also given with a 2-frame slack at boundaries (MetaWorld runs at 80 fps: 25 ms).
@@ -94,6 +99,55 @@ def evaluate(model, episodes, device: str) -> tuple[dict, dict]:
     return report, scores
 
 
+def near_miss_report(scores: dict, episodes, num_stages: int) -> dict | None:
+    """Reward quality on scripted near-miss failures, per failure kind and over all of them (None
+    when the data has none). A failure's furthest truth stage is where it got before going wrong;
+    `reward_at_furthest_stage` is its highest reward there, `expert_reward_at_that_stage` the
+    experts' highest reward in the same stage: a model that pays near misses like experts shows it.
+    `frames_above_truth_stage`: predicted stage > truth stage; `frames_reward_above_truth_stage`:
+    reward above the truth stage's ceiling (truth + 1) / K."""
+    experts = [e for e in episodes if e.kind == "expert"]
+    failures = [e for e in episodes if e.kind == "failure" and e.truth_stage is not None]
+    if not failures or not experts:
+        return None
+
+    def peak_in_stage(e, stage: int) -> float | None:
+        frames = e.truth_stage == stage
+        return float(scores[e.episode]["reward"][frames].max()) if frames.any() else None
+
+    def summary(group: list) -> dict:
+        mean_e = [float(scores[e.episode]["reward"].mean()) for e in experts]
+        final_e = [float(scores[e.episode]["reward"][-1]) for e in experts]
+        reached, expert_same, above, above_r, frames = [], [], 0, 0, 0
+        for e in group:
+            r, st = scores[e.episode]["reward"], scores[e.episode]["stage"]
+            furthest = int(e.truth_stage.max())
+            reached.append(peak_in_stage(e, furthest))
+            expert_same += [v for v in (peak_in_stage(x, furthest) for x in experts if x.truth_stage is not None)
+                            if v is not None]
+            above += int((st > e.truth_stage).sum())
+            above_r += int((r > (e.truth_stage + 1) / num_stages + 1e-6).sum())
+            frames += len(r)
+        return {
+            "episodes": len(group),
+            "auroc_mean_reward": auroc(mean_e, [float(scores[e.episode]["reward"].mean()) for e in group]),
+            "auroc_final_reward": auroc(final_e, [float(scores[e.episode]["reward"][-1]) for e in group]),
+            "mean_reward": float(np.mean([scores[e.episode]["reward"].mean() for e in group])),
+            "furthest_truth_stage_mean": float(np.mean([e.truth_stage.max() for e in group])),
+            "reward_at_furthest_stage": float(np.mean([v for v in reached if v is not None])),
+            "expert_reward_at_that_stage": float(np.mean(expert_same)) if expert_same else None,
+            "frames_above_truth_stage": above / frames,
+            "frames_reward_above_truth_stage": above_r / frames,
+        }
+
+    kinds = sorted({e.failure_kind or "unnamed" for e in failures})
+    randoms = [e for e in episodes if e.kind == "random"]
+    return {"auroc_expert_vs_random": auroc([float(scores[e.episode]["reward"].mean()) for e in experts],
+                                            [float(scores[e.episode]["reward"].mean()) for e in randoms]),
+            "by_kind": {k: summary([e for e in failures if (e.failure_kind or "unnamed") == k]) for k in kinds},
+            "all": summary(failures)}
+
+
 def plot(scores: dict, episodes, title: str, path: Path) -> None:
     import matplotlib
 
@@ -137,6 +191,9 @@ def main(argv=None) -> dict:
                              image_size=cfg.image_size, camera=cfg.camera, labels="none", device=device,
                              cache_dir=args.cache_dir)
     report, scores = evaluate(model, episodes, device)
+    near_miss = near_miss_report(scores, episodes, cfg.num_stages)
+    if near_miss is not None:
+        report["near_miss"] = near_miss
     out = args.out or args.checkpoint / f"eval-{args.dataset.name}"
     out.mkdir(parents=True, exist_ok=True)
     report = {"checkpoint": str(args.checkpoint), "dataset": str(args.dataset), **report}

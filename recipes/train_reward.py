@@ -37,6 +37,7 @@ class Args:
     steps: int | None = None  # overrides epochs
     batch_size: int = 64
     learning_rate: float = 1e-3
+    rank_pairs: str = "segment"  # L_rank pairs from the whole stage segment, or "clip" (the old 8-frame clips)
     consistency: bool = True  # encode a bank of weak/strong augmented views for L_cons (5x encoding)
     use_stage: bool = True
     use_progress: bool = True
@@ -131,6 +132,7 @@ def build_config(args: Args, device: str):
                      use_grasp_gate=args.use_grasp_gate, use_ood_gates=args.use_ood_gates,
                      dataset_fingerprint=dataset_fingerprint(args.dataset), label_source=label_source,
                      learning_rate=args.learning_rate, epochs=args.epochs, batch_size=args.batch_size, seed=args.seed,
+                     rank_pairs=args.rank_pairs,
                      device=device)
     return cfg, camera, size
 

@@ -211,7 +211,7 @@ def _add_annotate(sub) -> None:
     vlm.add_argument("--retries", type=int, default=3, help="transport retries per request")
     vlm.add_argument("--backoff", type=float, default=1.0, help="first retry delay in seconds (doubles each time)")
     vlm.add_argument("--cache-dir", type=Path, default=None, help="response cache (default ~/.cache/stdr/vlm)")
-    vlm.add_argument("--device", default="auto", help="transformers backend device")
+    vlm.add_argument("--device", default="auto", help="transformers backend and frame encoder device")
     pr = ann.add_argument_group("proprio")
     pr.add_argument("--state-key", default=None,
                     help="per-frame state feature (default: observation.state, columns named per platform)")

@@ -132,6 +132,7 @@ class EpisodeData:
     grasp: np.ndarray | None  # (T,) bool
     truth_stage: np.ndarray | None
     success: np.ndarray  # (T,) bool (next.success)
+    failure_kind: str = ""  # scripted near misses: stop-early, miss-grasp, drop, wrong-goal, overshoot
 
     def __len__(self) -> int:
         return len(self.feats["plain"])
@@ -218,6 +219,8 @@ def load_episodes(root: Path, *, encoder: str, pretrained: bool, image_size: int
             truth_stage=truth[ep] if truth is not None else None,
             success=(np.stack(g[C.SUCCESS].to_numpy()).reshape(-1).astype(bool) if C.SUCCESS in cols
                      else np.zeros(n, dtype=bool)),
+            failure_kind=(str(table.loc[ep, C.EPISODE_FAILURE_KIND] or "")
+                          if C.EPISODE_FAILURE_KIND in table.columns else ""),
         ))
     return out
 

@@ -5,7 +5,9 @@
 - `changepoint`: splits each episode into K stages along time from frame embeddings of the offline
   EfficientNet-Lite0 encoder: the K-segment partition that minimises the within-segment variance
   (exact dynamic programming over contiguous segments, so labels are monotone by construction),
-  computed on PCA-reduced features of up to `max_frames` evenly spaced frames.
+  computed on PCA-reduced features of up to `max_frames` evenly spaced frames. The embeddings come
+  from the feature cache `recipes.train_reward` reads (`cached_embeddings`), so a dataset's frames
+  are encoded once for annotation and training together.
 """
 
 from __future__ import annotations
@@ -45,31 +47,59 @@ def optimal_segments(x: np.ndarray, k: int, min_len: int = 1) -> list[int]:
     return starts[::-1]
 
 
+def cached_embeddings(frames: DatasetFrames, encoder: str = "efficientnet-lite0", device: str = "cpu",
+                      cache_dir=None, progress: bool = True) -> dict[int, np.ndarray]:
+    """episode -> (T, D) pretrained embeddings of every frame of `frames.camera` at the dataset's own
+    size, from (or into) the feature cache that training reads (stdr_models.features)."""
+    from stdr_models.features import encode_dataset
+
+    size = int(frames.dataset.meta.features[frames.key]["shape"][0])
+    return encode_dataset(frames.root, encoder=encoder, pretrained=True, image_size=size, camera=frames.camera,
+                          views=("plain",), device=device, cache_dir=cache_dir, progress=progress)["plain"]
+
+
+def sample_indices(n: int, max_frames: int) -> np.ndarray:
+    """Up to `max_frames` evenly spaced frame indices of an n-frame episode."""
+    return np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+
+
+def pca_embeddings(feats: np.ndarray, dims: int) -> np.ndarray:
+    """Per-episode standardised embeddings reduced to their first `dims` principal components."""
+    feats = (feats - feats.mean(0)) / (feats.std(0) + 1e-6)
+    u, sv, _ = np.linalg.svd(feats - feats.mean(0), full_matrices=False)
+    return u[:, :dims] * sv[:dims]
+
+
 class ChangePointAnnotator:
     name = "changepoint"
 
     def __init__(self, k: int, *, encoder: str = "efficientnet-lite0", max_frames: int = 64, pca_dims: int = 16,
-                 device: str = "cpu") -> None:
-        from stdr_models.encoders import FrozenEncoder
-
+                 device: str = "cpu", embeddings: dict[int, np.ndarray] | None = None) -> None:
+        """`embeddings` (episode -> per-frame features, e.g. `cached_embeddings`) skip the encoder."""
         if k < 1:
             raise ValueError(f"K must be >= 1, got {k}")
         self.k, self.max_frames, self.pca_dims = k, max_frames, pca_dims
-        self.encoder = FrozenEncoder(encoder, device=device)
+        self.encoder_name, self.embeddings = encoder, embeddings
+        self.encoder = None
+        if embeddings is None:
+            from stdr_models.encoders import FrozenEncoder
+
+            self.encoder = FrozenEncoder(encoder, device=device)
 
     def info(self) -> dict:
-        return {"annotator": self.name, "encoder": self.encoder.spec.name, "k": self.k,
+        return {"annotator": self.name, "encoder": self.encoder_name, "k": self.k,
                 "max_frames": self.max_frames, "pca_dims": self.pca_dims}
 
     def segment(self, frames: DatasetFrames, episode: int) -> np.ndarray:
         n = frames.length(episode)
         if n < self.k:
             raise ValueError(f"episode {episode} has {n} frames, fewer than K={self.k}")
-        idx = np.unique(np.linspace(0, n - 1, min(n, self.max_frames)).round().astype(int))
-        feats = self.encoder.encode(np.stack(frames.fetch(episode, idx.tolist())))
-        feats = (feats - feats.mean(0)) / (feats.std(0) + 1e-6)
-        u, sv, _ = np.linalg.svd(feats - feats.mean(0), full_matrices=False)
-        z = u[:, : self.pca_dims] * sv[: self.pca_dims]
+        idx = sample_indices(n, self.max_frames)
+        if self.embeddings is not None:
+            feats = np.asarray(self.embeddings[episode], dtype=np.float32)[idx]
+        else:
+            feats = self.encoder.encode(np.stack(frames.fetch(episode, idx.tolist())))
+        z = pca_embeddings(feats, self.pca_dims)
         starts = optimal_segments(z, self.k, min_len=1 if len(idx) < 2 * self.k else 2)
         labels = np.zeros(n, dtype=np.int64)
         for stage, s in enumerate(starts[1:], start=1):

@@ -250,24 +250,24 @@ class ProprioAnnotator:
 
 class VisualFeatures:
     """The change-point annotator's frame embeddings (PCA of EfficientNet-Lite0 features on up to
-    `max_frames` evenly spaced frames), held to every frame and standardised as one block."""
+    `max_frames` evenly spaced frames), held to every frame and standardised as one block. The
+    embeddings come from the feature cache (`offline.cached_embeddings`), shared with training."""
 
     def __init__(self, frames, *, encoder: str = "efficientnet-lite0", max_frames: int = 64, pca_dims: int = 16,
                  device: str = "cpu") -> None:
-        from stdr_models.encoders import FrozenEncoder
+        from stdr_data.annotate.offline import cached_embeddings
 
-        self.frames, self.max_frames, self.pca_dims = frames, max_frames, pca_dims
-        self.encoder = FrozenEncoder(encoder, device=device)
+        self.frames, self.encoder, self.max_frames, self.pca_dims = frames, encoder, max_frames, pca_dims
+        self.embeddings = cached_embeddings(frames, encoder, device)
 
     def info(self) -> dict:
-        return {"encoder": self.encoder.spec.name, "max_frames": self.max_frames, "pca_dims": self.pca_dims,
+        return {"encoder": self.encoder, "max_frames": self.max_frames, "pca_dims": self.pca_dims,
                 "camera": self.frames.camera}
 
     def __call__(self, episode: int, n: int) -> np.ndarray:
-        idx = np.unique(np.linspace(0, n - 1, min(n, self.max_frames)).round().astype(int))
-        feats = self.encoder.encode(np.stack(self.frames.fetch(episode, idx.tolist())))
-        feats = (feats - feats.mean(0)) / (feats.std(0) + 1e-6)
-        u, sv, _ = np.linalg.svd(feats - feats.mean(0), full_matrices=False)
-        z = u[:, : self.pca_dims] * sv[: self.pca_dims]
+        from stdr_data.annotate.offline import pca_embeddings, sample_indices
+
+        idx = sample_indices(n, self.max_frames)
+        z = pca_embeddings(np.asarray(self.embeddings[episode], dtype=np.float32)[idx], self.pca_dims)
         held = z[np.searchsorted(idx, np.arange(n), side="right") - 1]  # each frame takes the last sampled one
         return _standardise(held)

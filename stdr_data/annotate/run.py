@@ -74,6 +74,14 @@ def task_stage_names(meta: dict, k: int) -> list[str]:
     return list(names) if len(names) == k else [f"stage_{i + 1}" for i in range(k)]
 
 
+def _encoder_device(args: Namespace) -> str:
+    """The frame encoder's device: CUDA when present unless --device names another."""
+    import torch
+
+    device = getattr(args, "device", "auto") or "auto"
+    return ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+
+
 def _state_key(root: Path, args: Namespace) -> str | None:
     from stdr_data.annotate.apply import has_feature
 
@@ -100,7 +108,8 @@ def proprio_labels(root: Path, args: Namespace, meta: dict, table, experts: list
     if args.annotator == "visual+proprio":
         from stdr_data.annotate.frames import DatasetFrames
 
-        visual = VisualFeatures(DatasetFrames(root, args.camera), encoder=args.encoder, max_frames=args.max_frames)
+        visual = VisualFeatures(DatasetFrames(root, args.camera), encoder=args.encoder, max_frames=args.max_frames,
+                                device=_encoder_device(args))
     ann = ProprioAnnotator(int(k), layout, visual=visual)
     labels: dict[int, np.ndarray] = {}
     grasp: dict[int, np.ndarray] = {}
@@ -159,7 +168,7 @@ def annotate_dataset(args: Namespace) -> dict:
             report["grasp_stage"] = info["grasp_stage"]
     elif args.annotator in ("changepoint", "proprio", "visual+proprio"):
         from stdr_data.annotate.frames import DatasetFrames
-        from stdr_data.annotate.offline import ChangePointAnnotator
+        from stdr_data.annotate.offline import ChangePointAnnotator, cached_embeddings
 
         if args.annotator != "changepoint":
             key = getattr(args, "state_key", None) or C.STATE
@@ -172,7 +181,8 @@ def annotate_dataset(args: Namespace) -> dict:
         if not k:
             raise ValueError(f"{root}: the dataset has no task definition to take K from; pass --k")
         frames = DatasetFrames(root, args.camera)
-        ann = ChangePointAnnotator(int(k), encoder=args.encoder, max_frames=args.max_frames)
+        ann = ChangePointAnnotator(int(k), encoder=args.encoder, max_frames=args.max_frames,
+                                   embeddings=cached_embeddings(frames, args.encoder, _encoder_device(args)))
         from tqdm import tqdm
 
         labels = {e: ann.segment(frames, e) for e in tqdm(experts, desc="changepoint", unit="ep")}
