@@ -3,8 +3,9 @@
 
 DEMO_TASK      ?= button-press-v3
 DEMO_OUT       ?= outputs/demo/$(DEMO_TASK)
-# changepoint: the offline fallback annotator; oracle: simulator truth; vlm: needs a VLM server
-DEMO_ANNOTATOR ?= changepoint
+# proprio: the best VLM-free annotator on button-press (results/labels.md): gripper events + arm motion from
+# the dataset's state, no images needed; changepoint: frame embeddings; oracle: simulator truth; vlm: a VLM server
+DEMO_ANNOTATOR ?= proprio
 PY := .venv/bin/python
 
 setup:

@@ -194,7 +194,8 @@ def _add_annotate(sub) -> None:
                      required=True, help="proprio: gripper events + arm motion from the state/action (no VLM, "
                      "no images); visual+proprio: joined with the frame embeddings; sarm: import the subtask "
                      "annotations of LeRobot's SARM annotation tool")
-    ann.add_argument("--name", default=None, help="name the annotation is kept under (default: the annotator's)")
+    ann.add_argument("--name", default=None, help="name the annotation is kept under (default: the "
+                     "annotator's; visual+proprio: visual_proprio)")
     ann.add_argument("--camera", default=None, help="camera the annotator looks at (default: the first)")
     ann.add_argument("--k", type=int, default=None,
                      help="number of stages (vlm: skip the robust choice; changepoint: default from the task)")

@@ -122,7 +122,9 @@ def proprio_labels(root: Path, args: Namespace, meta: dict, table, experts: list
         if ep in experts:
             labels[ep], details = ann.segment(ep, state, action)
             held = details["grasp"]
-            close = [t for t in details["events"] if held is not None and t < len(held)]
+            sig = signals(state, action, layout)
+            closing = sig.closing
+            close = [t for t in details["events"] if closing is not None and closing[t] > 0.5]
             if close:  # the stage the first close event starts (the grasp stage when K agrees)
                 grasp_starts.append(int(labels[ep][close[0]]))
         else:
@@ -136,7 +138,9 @@ def proprio_labels(root: Path, args: Namespace, meta: dict, table, experts: list
         info["grasp_labels"] = f"gripper ({layout.state_key}[{layout.gripper_index}] / action command)"
         if grasp_starts:
             values, counts = np.unique(grasp_starts, return_counts=True)
-            info["grasp_stage"] = int(values[np.argmax(counts)])
+            stage = int(values[np.argmax(counts)])
+            if stage < int(k) - 1:  # a grasp stage needs a successor it guards
+                info["grasp_stage"] = stage
     return labels, (grasp if len(grasp) == len(table.index) else None), info
 
 
@@ -148,7 +152,7 @@ def annotate_dataset(args: Namespace) -> dict:
     meta = _meta(root)
     kinds = table[C.EPISODE_KIND] if C.EPISODE_KIND in table.columns else None
     experts = [int(e) for e in table.index if kinds is None or kinds[e] == "expert"]
-    name = args.name or args.annotator
+    name = args.name or args.annotator.replace("+", "_")  # visual+proprio is kept as visual_proprio
     report: dict = {"dataset": str(root), "annotator": args.annotator, "name": name, "experts": len(experts)}
     grasp: dict[int, np.ndarray] | None = None  # grasp labels from the gripper (else truth.grasp is copied)
 
