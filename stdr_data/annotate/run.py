@@ -210,7 +210,8 @@ def annotate_dataset(args: Namespace) -> dict:
         finally:
             backend.close()
         report |= vlm_report
-        stage_names = task_stage_names(meta, vlm_report["k"])
+        # the VLM's own stage numbering (train_reward maps it onto the task's stages by index when K agrees)
+        stage_names = [f"stage_{i + 1}" for i in range(vlm_report["k"])]
         info = {**ann.info(), "camera": frames.camera, "k": vlm_report["k"],
                 "reference_counts": vlm_report["reference_counts"], "reconciled": vlm_report["reconciled"]}
 
