@@ -24,6 +24,12 @@ from stdr_data.sources.metaworld import MetaWorldConfig
 SIZE = 64
 
 
+@pytest.fixture(autouse=True)
+def _private_feature_cache(tmp_path, monkeypatch):
+    """changepoint / visual+proprio read frame embeddings through the feature cache: keep it per test."""
+    monkeypatch.setenv("STDR_CACHE_DIR", str(tmp_path / "stdr-cache"))
+
+
 @pytest.fixture()
 def pick_copy(pick_place_dataset, tmp_path) -> Path:
     dst = tmp_path / "pp"
