@@ -133,6 +133,10 @@ def main(argv=None) -> dict:
     device = resolve_device(args.device)
     model = STDRReward.from_pretrained(args.checkpoint, device=device).model
     cfg = model.config
+    from stdr_data.render import check_same_profile, dataset_render_profile
+
+    check_same_profile(cfg.render_profile, f"the checkpoint {args.checkpoint}", dataset_render_profile(args.dataset),
+                       f"the dataset {args.dataset}")
     episodes = load_episodes(args.dataset, encoder=cfg.encoder, pretrained=cfg.encoder_pretrained,
                              image_size=cfg.image_size, camera=cfg.camera, labels="none", device=device,
                              cache_dir=args.cache_dir)

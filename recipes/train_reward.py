@@ -55,13 +55,15 @@ def resolve_device(device: str) -> str:
 
 
 def load_negatives(path: Path, camera: str, size: int, encoder: str, pretrained: bool, device: str,
-                   cache_dir: Path | None) -> list:
+                   cache_dir: Path | None, profile: str = "full") -> list:
     """The unsuccessful episodes of `path` as negatives (features of `camera` at `size`)."""
     import dataclasses
 
     from stdr_data.info import dataset_summary
+    from stdr_data.render import check_same_profile, dataset_render_profile
     from stdr_models.features import load_episodes
 
+    check_same_profile(dataset_render_profile(path), f"--negatives {path}", profile, "the training dataset")
     cams = dataset_summary(path)["cameras"]
     if camera not in cams:
         raise SystemExit(f"--negatives {path}: no camera {camera!r} (the training dataset's); it has {', '.join(cams)}")
@@ -104,6 +106,7 @@ def build_config(args: Args, device: str):
                      feature_dim=dim, use_stage=args.use_stage, use_progress=args.use_progress,
                      use_grasp_gate=args.use_grasp_gate, use_ood_gates=args.use_ood_gates,
                      dataset_fingerprint=dataset_fingerprint(args.dataset), label_source=label_source,
+                     render_profile=meta.get("render_profile", "full"),
                      learning_rate=args.learning_rate, epochs=args.epochs, batch_size=args.batch_size, seed=args.seed,
                      device=device)
     return cfg, camera, size
@@ -125,7 +128,8 @@ def main(argv=None) -> Path:
                              image_size=size, camera=camera, labels=args.labels, views=views, device=device,
                              cache_dir=args.cache_dir)
     extra = [e for path in args.negatives
-             for e in load_negatives(path, camera, size, args.encoder, not args.random_encoder, device, args.cache_dir)]
+             for e in load_negatives(path, camera, size, args.encoder, not args.random_encoder, device, args.cache_dir,
+                                     cfg.render_profile)]
     t1 = time.perf_counter()
     model, report = train_stdr(cfg, episodes + extra, device=device, steps=args.steps)
     t2 = time.perf_counter()

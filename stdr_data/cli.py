@@ -58,6 +58,9 @@ def _add_convert(sub) -> None:
     mw.add_argument("--camera", action="append", default=None,
                     help="camera name; repeat or comma-separate for several (default: corner)")
     _add_simulator_args(mw, horizon="env's 500", tail=10, negative_length=100)
+    mw.add_argument("--render-profile", default="full", choices=("full", "fast"),
+                    help="fast: decimated visual meshes (~3x faster frames on the CPU); the reward model and RL "
+                         "then render the same way")
 
     ms = sources.add_parser("maniskill", help="ManiSkill 3 scripted experts + random rollouts (the maniskill extra)",
                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -105,7 +108,7 @@ def _run_convert_metaworld(args) -> int:
     # Every check that can fail happens here, before any episode is simulated.
     config = MetaWorldConfig(task=args.task, cameras=_cameras(args.camera or ["corner"]), size=args.size,
                              horizon=args.horizon, tail=args.tail, negative_length=args.negative_length,
-                             max_retries=args.max_retries)
+                             max_retries=args.max_retries, render_profile=args.render_profile)
     out = convert_metaworld(config, args.out, episodes=args.episodes, negatives=args.negatives, seed=args.seed,
                             resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
                             progress=not args.no_progress, background_writer=not args.inline_writer)

@@ -136,7 +136,8 @@ def _convert(make_source, settings: dict, platform: str, robot_type: str, config
             print(f"{writer.out} is already complete with these settings; nothing to do.")
             return writer.out
         source_meta = {"platform": platform, "robot_type": robot_type, "cameras": list(config.cameras),
-                       "image_size": [config.size, config.size], "fps": source.fps}
+                       "image_size": [config.size, config.size], "fps": source.fps,
+                       "render_profile": getattr(config, "render_profile", "full")}
         appender = {
             "root": writer.dataset_dir, "repo_id": f"stdr/{platform}-{config.task}", "fps": source.fps,
             "features": C.frame_features(list(config.cameras), config.size, config.size,

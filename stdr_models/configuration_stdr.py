@@ -23,6 +23,7 @@ class STDRConfig(RewardModelConfig):
     camera: str = "corner"  # dataset camera the model looks at (observation.images.<camera>)
     image_size: int = 128  # frames are resized to image_size x image_size
     window: int = 16  # L: frames in the discriminator's / VAE's window (0.2 s at 80 fps)
+    render_profile: str = "full"  # how the training frames were rendered (stdr_data.render); RL renders the same
 
     # --- stages -----------------------------------------------------------------------------
     stage_names: list[str] = field(default_factory=lambda: ["stage_1", "stage_2"])
@@ -75,6 +76,8 @@ class STDRConfig(RewardModelConfig):
         super().__post_init__()
         if self.encoder not in ENCODERS:
             raise ValueError(f"encoder must be one of {', '.join(ENCODERS)}, got {self.encoder!r}")
+        if self.render_profile not in ("full", "fast"):
+            raise ValueError(f"render_profile must be 'full' or 'fast', got {self.render_profile!r}")
         if not 16 <= self.image_size <= 1024:
             raise ValueError(f"image_size must be in [16, 1024], got {self.image_size}")
         if self.window < 1:

@@ -5,11 +5,18 @@
 - `resnet18`: torchvision's ImageNet ResNet-18 (the paper's choice); needs its weights, which
   torchvision downloads once (or finds in its cache / $TORCH_HOME).
 Random initialisation only when asked for (`pretrained=False`), never as a silent fallback.
+
+Runtimes (the RL hot path, `frame_encoder`): on the CPU the frozen trunk runs through ONNX Runtime
+(`OnnxEncoder`: exported once per encoder and input size, cached on disk, one intra-op thread per
+env worker unless told otherwise), 2-5x faster than eager torch at batch 1-4 on llvmpipe-class
+machines (results/bench_encoder.md); on CUDA it stays torch, so frames still batch to the GPU.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -18,6 +25,9 @@ from torch import nn
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 ENCODERS = ("efficientnet-lite0", "resnet18")
+RUNTIMES = ("auto", "torch", "onnx")
+ONNX_TOLERANCE = 1e-3  # max abs feature difference ONNX vs torch we accept (measured: ~1e-5)
+_ONNX_VERSION = "1"  # bump when the exported graph changes
 
 
 class EncoderUnavailable(RuntimeError):
@@ -104,3 +114,114 @@ class FrozenEncoder(nn.Module):
         out = [self(torch.from_numpy(np.ascontiguousarray(frames[i : i + batch_size]))).cpu().numpy()
                for i in range(0, len(frames), batch_size)]
         return np.concatenate(out) if out else np.zeros((0, self.spec.dim), np.float32)
+
+
+def check_runtime(runtime: str) -> str:
+    if runtime not in RUNTIMES:
+        raise ValueError(f"unknown encoder runtime {runtime!r}; choose one of {', '.join(RUNTIMES)}")
+    return runtime
+
+
+def onnx_available() -> bool:
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def resolve_runtime(runtime: str, device: str, pretrained: bool = True) -> str:
+    """auto: ONNX Runtime on the CPU (pretrained trunks, onnxruntime installed), torch otherwise.
+    A random trunk has no fixed weights to export, so it always runs in torch; CUDA stays torch."""
+    check_runtime(runtime)
+    on_cpu = str(device).startswith("cpu")
+    if runtime == "onnx":
+        if not on_cpu:
+            raise ValueError(f"encoder runtime onnx runs on the CPU only; device {device!r} uses torch "
+                             "(--encoder-runtime torch or auto)")
+        if not pretrained:
+            raise ValueError("encoder runtime onnx needs a pretrained trunk (a random one is not exported)")
+        if not onnx_available():
+            raise ValueError("encoder runtime onnx needs onnxruntime (pip install onnxruntime)")
+        return "onnx"
+    if runtime == "auto":
+        return "onnx" if on_cpu and pretrained and onnx_available() else "torch"
+    return "torch"
+
+
+def onnx_cache_dir() -> Path:
+    root = os.environ.get("STDR_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "stdr"
+    return Path(root) / "onnx"
+
+
+def onnx_path(name: str, image_size: int, cache_dir: Path | None = None) -> Path:
+    return Path(cache_dir or onnx_cache_dir()) / f"{name}-{image_size}px-torch{torch.__version__}-v{_ONNX_VERSION}.onnx"
+
+
+def export_onnx(name: str, image_size: int, cache_dir: Path | None = None) -> Path:
+    """The pretrained trunk (uint8 NHWC frames -> pooled features, any batch) as ONNX, exported once
+    (under a file lock, so parallel env workers wait for one export) and written atomically."""
+    import fcntl
+
+    path = onnx_path(name, image_size, cache_dir)
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.exists():
+            return path
+        import warnings
+
+        enc = FrozenEncoder(name, pretrained=True)
+        x = torch.zeros(1, image_size, image_size, 3, dtype=torch.uint8)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.onnx")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(enc, (x,), str(tmp), input_names=["frames"], output_names=["features"],
+                              dynamic_axes={"frames": {0: "n"}, "features": {0: "n"}}, opset_version=17,
+                              dynamo=False)
+        tmp.replace(path)
+    return path
+
+
+class OnnxEncoder:
+    """`FrozenEncoder` on ONNX Runtime's CPU provider: uint8 frames (N, S, S, 3) -> features (N, dim).
+    `threads` intra-op threads (1 in an env worker: the workers are the parallelism), no spinning
+    (spin-waiting threads would take cores from the other workers on a small machine)."""
+
+    def __init__(self, name: str = "efficientnet-lite0", *, image_size: int, threads: int = 1,
+                 cache_dir: Path | None = None) -> None:
+        import onnxruntime as ort
+
+        if name not in ENCODERS:
+            raise ValueError(f"unknown encoder {name!r}; choose one of {', '.join(ENCODERS)}")
+        self.image_size = image_size
+        self.spec = EncoderSpec(name, {"efficientnet-lite0": 1280, "resnet18": 512}[name], True)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = max(1, threads)
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self.session = ort.InferenceSession(str(export_onnx(name, image_size, cache_dir)), opts,
+                                            providers=["CPUExecutionProvider"])
+
+    def __call__(self, frames) -> np.ndarray:
+        frames = frames.numpy() if torch.is_tensor(frames) else frames
+        if frames.shape[1:] != (self.image_size, self.image_size, 3):
+            raise ValueError(f"expected frames (N, {self.image_size}, {self.image_size}, 3), got {frames.shape}")
+        return self.session.run(None, {"frames": np.ascontiguousarray(frames, dtype=np.uint8)})[0]
+
+    def encode(self, frames: np.ndarray, batch_size: int = 64) -> np.ndarray:
+        out = [self(frames[i: i + batch_size]) for i in range(0, len(frames), batch_size)]
+        return np.concatenate(out) if out else np.zeros((0, self.spec.dim), np.float32)
+
+
+def frame_encoder(name: str, *, pretrained: bool, image_size: int, device: str = "cpu", runtime: str = "auto",
+                  threads: int = 1):
+    """The frozen trunk for online use: a callable uint8 frames (N, S, S, 3) -> features. ONNX
+    Runtime (numpy out) or torch (tensor on `device` out), as `resolve_runtime` decides."""
+    if resolve_runtime(runtime, device, pretrained) == "onnx":
+        return OnnxEncoder(name, image_size=image_size, threads=threads)
+    return FrozenEncoder(name, pretrained=pretrained, device=device)

@@ -23,6 +23,7 @@ from stdr_models.wrappers import (
     CameraFeatureWrapper,
     CameraFrameWrapper,
     STDRVecEnvReward,
+    StepTimer,
     TaskReward,
 )
 
@@ -80,7 +81,8 @@ class EnvSpec:
                                 truth=truth)
 
 
-def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1) -> STDRReward:
+def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1,
+                     encoder_runtime: str = "auto") -> STDRReward:
     """The STDR checkpoint as the online reward, with the ablation `reward` asks for."""
     from stdr_models.configuration_stdr import STDRConfig  # noqa: F401  (registers "stdr")
     from stdr_models.modeling_stdr import STDRRewardModel, load_config
@@ -101,7 +103,7 @@ def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto
         setattr(config, key, value)
     config.device = resolve_device(device)
     model = STDRRewardModel.from_pretrained(checkpoint, config=config)
-    return STDRReward(model.to(config.device), num_envs)
+    return STDRReward(model.to(config.device), num_envs, encoder_runtime=encoder_runtime)
 
 
 def load_goal_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1) -> GoalReward:
@@ -112,7 +114,8 @@ def load_goal_reward(reward: str, checkpoint: str | Path, *, device: str = "auto
     return goal
 
 
-def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, encoder: dict | None):
+def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, encoder: dict | None,
+            profile: str = "full", timings: bool = False):
     def thunk():
         import stdr_data  # noqa: F401  (headless GL set-up before MuJoCo loads in a fresh worker)
 
@@ -120,22 +123,40 @@ def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, en
         if reward in ENV_REWARDS:
             env = TaskReward(env, reward)
         if camera is not None:
-            env = (CameraFeatureWrapper(env, camera, size, **encoder) if encoder
-                   else CameraFrameWrapper(env, camera, size))
-        return env
+            env = (CameraFeatureWrapper(env, camera, size, profile=profile, **encoder) if encoder
+                   else CameraFrameWrapper(env, camera, size, profile))
+        return StepTimer(env) if timings else env
 
     return thunk
+
+
+def check_render_profile(reward_profile: str, env_profile: str | None, checkpoint) -> str:
+    """The profile the env renders with: the reward checkpoint's; asking for another is an error."""
+    from stdr_data.render import check_profile
+
+    check_profile(reward_profile)
+    if env_profile is not None and check_profile(env_profile) != reward_profile:
+        raise ValueError(f"render profile mismatch: the reward checkpoint {checkpoint} was trained on render profile "
+                         f"{reward_profile!r}, the env was asked to render {env_profile!r}; render with the "
+                         "checkpoint's profile or train a reward model on a dataset converted with "
+                         f"--render-profile {env_profile}")
+    return reward_profile
 
 
 def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoint: str | Path | None = None,
                  device: str = "auto", gamma: float = 0.99, success_reward: str = "absorbing",
                  render_size: int | None = None, vec: str = "subproc",
-                 encode_in_workers: bool = True) -> tuple[VecEnv, STDRReward | GoalReward | None]:
+                 encode_in_workers: bool = True, render_profile: str | None = None, encoder_runtime: str = "auto",
+                 timings: bool = False) -> tuple[VecEnv, STDRReward | GoalReward | None]:
     """Training envs: task env -> (camera) -> vectorised -> reward -> absorbing success -> VecMonitor.
 
     With SubprocVecEnv and `encode_in_workers`, each worker renders and encodes its own frames (the
-    encoder runs in parallel across workers; the main process runs only the small heads). Returns
-    the VecEnv and the learned reward it scores with (STDR or VIP/LIV; None for env rewards)."""
+    encoder runs in parallel across workers; the main process runs only the small heads); without,
+    the workers send frames and the main process encodes all envs' frames in one call. The env
+    renders with the checkpoint's render profile (`render_profile`, when given, must be the same).
+    `encoder_runtime`: see stdr_models.encoders.frame_encoder. `timings`: each env worker keeps
+    its step / render / encode seconds (wrappers.StepTimer, for recipes.bench_rl). Returns the VecEnv
+    and the learned reward it scores with (STDR or VIP/LIV; None for env rewards)."""
     check_reward(reward)
     if success_reward not in ("absorbing", "once"):
         raise ValueError(f"success_reward must be 'absorbing' or 'once', got {success_reward!r}")
@@ -143,6 +164,7 @@ def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoi
         raise ValueError(f"vec must be 'subproc' or 'dummy', got {vec!r}")
     stdr = None
     camera = size = encoder = None
+    profile = "full"
     subproc = vec == "subproc" and n_envs > 1
     if needs_images(reward):
         if checkpoint is None:
@@ -150,12 +172,19 @@ def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoi
         if reward in GOAL_REWARDS:
             stdr = load_goal_reward(reward, checkpoint, device=device, num_envs=n_envs)
         else:
-            stdr = load_stdr_reward(reward, checkpoint, device=device, num_envs=n_envs)
+            stdr = load_stdr_reward(reward, checkpoint, device=device, num_envs=n_envs, encoder_runtime=encoder_runtime)
         camera, size = stdr.config.camera, render_size or stdr.image_size
+        profile = check_render_profile(getattr(stdr.config, "render_profile", "full"), render_profile, checkpoint)
         if reward in STDR_VARIANTS and subproc and encode_in_workers and stdr.device.type == "cpu":
             encoder = {"encoder": stdr.config.encoder, "pretrained": stdr.config.encoder_pretrained,
-                       "image_size": stdr.image_size}
-    fns = [_env_fn(spec, reward, camera, size, encoder) for _ in range(n_envs)]
+                       "image_size": stdr.image_size, "runtime": stdr.encoder_runtime}
+            if stdr.encoder_runtime == "onnx":  # export once here, not in every worker at once
+                from stdr_models.encoders import export_onnx
+
+                export_onnx(stdr.config.encoder, stdr.image_size)
+    elif render_profile is not None:
+        raise ValueError(f"--reward {reward} renders nothing, so a render profile does not apply")
+    fns = [_env_fn(spec, reward, camera, size, encoder, profile, timings) for _ in range(n_envs)]
     venv: VecEnv = SubprocVecEnv(fns, start_method="spawn") if subproc else DummyVecEnv(fns)
     venv.seed(seed)
     if stdr is not None:

@@ -41,12 +41,17 @@ def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
 
 
 class STDRReward:
-    def __init__(self, model: STDRRewardModel, num_envs: int = 1) -> None:
+    def __init__(self, model: STDRRewardModel, num_envs: int = 1, *, encoder_runtime: str = "auto") -> None:
+        """`encoder_runtime`: auto (ONNX Runtime on the CPU, torch on CUDA), torch or onnx; see
+        stdr_models.encoders.frame_encoder. The trunk is built on first use."""
+        from stdr_models.encoders import resolve_runtime
+
         self.model = model.eval()
         self.config = model.config
         self.num_envs = num_envs
         self.device = model.feat_mean.device
-        self._encoder = model.encoder()
+        self.encoder_runtime = resolve_runtime(encoder_runtime, str(self.device), self.config.encoder_pretrained)
+        self._encoder = None
         self._window = torch.zeros(num_envs, self.config.window, self.config.feature_dim, device=self.device)
         self._fresh = torch.ones(num_envs, dtype=torch.bool, device=self.device)
         self.last: STDROutput | None = None
@@ -85,10 +90,27 @@ class STDRReward:
         self._window[ids] = feats[:, None].expand(-1, self.config.window, -1)
         self._fresh[ids] = False
 
+    @property
+    def render_profile(self) -> str:
+        """The render profile the model was trained on (stdr_data.render): the env must render the same."""
+        return getattr(self.config, "render_profile", "full")
+
+    def encoder(self):
+        if self._encoder is None:
+            if self.encoder_runtime == "onnx":
+                from stdr_models.encoders import OnnxEncoder
+
+                self._encoder = OnnxEncoder(self.config.encoder, image_size=self.image_size,
+                                            threads=torch.get_num_threads())
+            else:
+                self._encoder = self.model.encoder()
+        return self._encoder
+
     @torch.no_grad()
     def encode(self, frames: np.ndarray) -> torch.Tensor:
-        """Camera frames (N, H, W, 3) uint8 -> the frozen trunk's features (N, D)."""
-        return self._encoder(torch.from_numpy(np.ascontiguousarray(self.resize_frames(frames))))
+        """Camera frames (N, H, W, 3) uint8 -> the frozen trunk's features (N, D), one call per batch."""
+        feats = self.encoder()(torch.from_numpy(np.ascontiguousarray(self.resize_frames(frames))))
+        return torch.from_numpy(feats).to(self.device) if isinstance(feats, np.ndarray) else feats
 
     def resize_frames(self, frames: np.ndarray) -> np.ndarray:
         return resize_frames(frames, self.image_size)
@@ -96,11 +118,14 @@ class STDRReward:
     @torch.no_grad()
     def __call__(self, frames: np.ndarray, success: np.ndarray | None = None) -> np.ndarray:
         """frames (N, H, W, 3) uint8, success (N,) -> rewards (N,) float32 in [0, 1]."""
+        return self.score_features(self.encode(self.check_frames(frames)), success)
+
+    def check_frames(self, frames: np.ndarray) -> np.ndarray:
         if frames.ndim != 4 or frames.shape[0] != self.num_envs or frames.shape[-1] != 3:
             raise ValueError(f"expected frames of shape ({self.num_envs}, H, W, 3), got {frames.shape}")
         if frames.dtype != np.uint8:
             raise ValueError(f"expected uint8 frames, got {frames.dtype}")
-        return self.score_features(self.encode(frames), success)
+        return frames
 
     @torch.no_grad()
     def score_features(self, feats, success: np.ndarray | None = None) -> np.ndarray:

@@ -15,6 +15,9 @@ kept in `info["env_reward"]`.
 
 from __future__ import annotations
 
+import time
+from collections import defaultdict
+
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
@@ -25,27 +28,68 @@ FRAME_KEY = "stdr_frame"
 FEATURES_KEY = "stdr_features"
 
 
+# Seconds spent in this process (an env worker) per part of a step, for recipes.bench_rl's breakdown.
+TIMINGS: defaultdict[str, float] = defaultdict(float)
+
+
 def info_success(info: dict) -> bool:
     return bool(info.get("success", info.get("is_success", False)))
 
 
-class CameraFrameWrapper(gym.Wrapper):
-    """Adds the rendered camera frame (uint8 HxWx3, upright) to `info` on reset and every step."""
+class StepTimer(gym.Wrapper):
+    """Outermost wrapper of a benchmarked env: its step/reset time (TIMINGS["step"]) and counts;
+    `stdr_timings()` (through SB3's env_method) returns this worker's TIMINGS."""
 
-    def __init__(self, env: gym.Env, camera: str, size: int) -> None:
+    def reset(self, **kwargs):
+        t0 = time.perf_counter()
+        out = self.env.reset(**kwargs)
+        TIMINGS["step"] += time.perf_counter() - t0
+        TIMINGS["resets"] += 1
+        return out
+
+    def step(self, action):
+        t0 = time.perf_counter()
+        out = self.env.step(action)
+        TIMINGS["step"] += time.perf_counter() - t0
+        TIMINGS["steps"] += 1
+        return out
+
+    def stdr_timings(self, reset: bool = False) -> dict[str, float]:
+        out = dict(TIMINGS)
+        if reset:
+            TIMINGS.clear()
+        return out
+
+
+class CameraFrameWrapper(gym.Wrapper):
+    """Adds the rendered camera frame (uint8 HxWx3, upright) to `info` on reset and every step,
+    drawn with the render profile the reward model was trained on (stdr_data.render)."""
+
+    def __init__(self, env: gym.Env, camera: str, size: int, profile: str = "full") -> None:
+        from stdr_data.render import check_profile
+
         super().__init__(env)
-        self.camera, self.size = camera, size
+        self.camera, self.size, self.profile = camera, size, check_profile(profile)
+        base = env.unwrapped
+        if profile != "full" and (hasattr(base, "render_camera") or not hasattr(base, "fullpath")):
+            raise ValueError(f"render profile {profile!r} is available for MetaWorld envs only; "
+                             f"{type(base).__name__} renders the full profile")
         self._renderer = None
 
     def _frame(self) -> np.ndarray:
         from stdr_data.render import CameraRenderer
 
+        t0 = time.perf_counter()
         base = self.env.unwrapped
         if hasattr(base, "render_camera"):  # envs that render their own cameras (ManiSkill, Franka Kitchen)
-            return base.render_camera(self.camera, self.size)
-        if self._renderer is None:  # created in the process that steps the env (GL contexts are per process)
-            self._renderer = CameraRenderer(base.model, [self.camera], self.size, self.size)
-        return self._renderer.render(base.data)[self.camera]
+            frame = base.render_camera(self.camera, self.size)
+        else:
+            if self._renderer is None:  # created in the process that steps the env (GL contexts are per process)
+                self._renderer = CameraRenderer(base.model, [self.camera], self.size, self.size, profile=self.profile,
+                                                xml_path=getattr(base, "fullpath", None))
+            frame = self._renderer.render(base.data)[self.camera]
+        TIMINGS["render"] += time.perf_counter() - t0
+        return frame
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -69,10 +113,10 @@ class CameraFeatureWrapper(CameraFrameWrapper):
     SubprocVecEnv worker): `info["stdr_features"]` (D,) float32 instead of the frame."""
 
     def __init__(self, env: gym.Env, camera: str, size: int, *, encoder: str, pretrained: bool,
-                 image_size: int, threads: int = 1) -> None:
-        super().__init__(env, camera, size)
+                 image_size: int, threads: int = 1, profile: str = "full", runtime: str = "auto") -> None:
+        super().__init__(env, camera, size, profile)
         self.encoder_args = (encoder, pretrained)
-        self.image_size, self.threads = image_size, threads
+        self.image_size, self.threads, self.runtime = image_size, threads, runtime
         self._encoder = None
 
     def _features(self) -> np.ndarray:
@@ -80,13 +124,19 @@ class CameraFeatureWrapper(CameraFrameWrapper):
 
         from stdr_models.online import resize_frames
 
+        frame = resize_frames(self._frame()[None], self.image_size)
+        t0 = time.perf_counter()
         if self._encoder is None:  # built in the worker that steps the env
-            from stdr_models.encoders import FrozenEncoder
+            from stdr_models.encoders import frame_encoder
 
             torch.set_num_threads(self.threads)
-            self._encoder = FrozenEncoder(self.encoder_args[0], pretrained=self.encoder_args[1])
-        frame = resize_frames(self._frame()[None], self.image_size)
-        return self._encoder(torch.from_numpy(np.ascontiguousarray(frame)))[0].numpy()
+            self._encoder = frame_encoder(self.encoder_args[0], pretrained=self.encoder_args[1],
+                                          image_size=self.image_size, runtime=self.runtime, threads=self.threads)
+            t0 = time.perf_counter()  # building the trunk is start-up, not encoding
+        feats = self._encoder(torch.from_numpy(np.ascontiguousarray(frame)))[0]
+        feats = feats if isinstance(feats, np.ndarray) else feats.numpy()
+        TIMINGS["encode"] += time.perf_counter() - t0
+        return feats
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -162,7 +212,17 @@ class STDRVecEnvReward(VecEnvWrapper):
             info["env_reward"] = float(rewards[i])
         success = np.array([info_success(info) for info in infos])
         batch = np.stack(batch)
-        stdr = self.stdr.score_features(batch, success) if key == FEATURES_KEY else self.stdr(batch, success)
+        t0 = time.perf_counter()
+        if key == FRAME_KEY and isinstance(self.stdr, STDRReward):  # one encoder call for the batch of envs
+            batch = self.stdr.encode(self.stdr.check_frames(batch))
+            t1 = time.perf_counter()
+            TIMINGS["main_encode"] += t1 - t0
+            t0 = t1
+        if key == FRAME_KEY and not isinstance(self.stdr, STDRReward):  # VIP/LIV: frames in, rewards out
+            stdr = self.stdr(batch, success)
+        else:
+            stdr = self.stdr.score_features(batch, success)
+        TIMINGS["main_heads"] += time.perf_counter() - t0
         if dones.any():
             self._reset_frames(np.flatnonzero(dones).tolist())
         return obs, stdr.astype(np.float32), dones, infos

@@ -17,7 +17,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from stdr_data.render import CameraRenderer, check_cameras, check_size
+from stdr_data.render import CameraRenderer, check_cameras, check_profile, check_size
 from stdr_data.sources.episode import Episode
 from stdr_data.sources.simulator import EpisodeLength, SeedStream, SimulatorSource
 from stdr_data.stages import StageSpec, StageTracker
@@ -51,10 +51,12 @@ class MetaWorldConfig:
     tail: int = 10  # frames recorded after the first success
     negative_length: int = 100  # frames per random rollout
     max_retries: int = 20  # failed expert attempts allowed per slot before giving up
+    render_profile: str = "full"  # full | fast (decimated visual meshes, stdr_data.render)
 
     def __post_init__(self) -> None:
         check_task(self.task)
         check_size(self.size)
+        check_profile(self.render_profile)
         if not self.cameras:
             raise ValueError("at least one camera is needed")
         for name, value in (("tail", self.tail), ("negative_length", self.negative_length),
@@ -165,7 +167,8 @@ class MetaWorldSource(SimulatorSource):
         self.fps = int(round(1.0 / env.dt))
         self.expert = ENV_POLICY_MAP[config.task]()  # the scripted policy (metaworld.policies)
         self._probes = MetaWorldProbeReader(env, config.task)
-        self.renderer = CameraRenderer(env.model, list(config.cameras), config.size, config.size)
+        self.renderer = CameraRenderer(env.model, list(config.cameras), config.size, config.size,
+                                       profile=config.render_profile, xml_path=env.fullpath)
 
     # -- description --------------------------------------------------------------------------
     @property
