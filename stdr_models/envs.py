@@ -25,6 +25,7 @@ from stdr_models.wrappers import (
     STDRVecEnvReward,
     StepTimer,
     TaskReward,
+    VecWaitTimer,
 )
 
 # reward name -> config overrides applied to the STDR checkpoint at load time
@@ -187,6 +188,8 @@ def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoi
     fns = [_env_fn(spec, reward, camera, size, encoder, profile, timings) for _ in range(n_envs)]
     venv: VecEnv = SubprocVecEnv(fns, start_method="spawn") if subproc else DummyVecEnv(fns)
     venv.seed(seed)
+    if timings:
+        venv = VecWaitTimer(venv)
     if stdr is not None:
         venv = STDRVecEnvReward(venv, stdr)
     if success_reward == "absorbing":

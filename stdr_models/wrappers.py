@@ -61,6 +61,28 @@ class StepTimer(gym.Wrapper):
         return out
 
 
+class VecWaitTimer(VecEnvWrapper):
+    """Right above the env workers of a benchmarked VecEnv: the main process's seconds waiting for them."""
+
+    def __init__(self, venv) -> None:
+        super().__init__(venv)
+        self.wait = 0.0
+
+    def reset(self):
+        return self.venv.reset()
+
+    def step_async(self, actions) -> None:
+        t0 = time.perf_counter()
+        self.venv.step_async(actions)
+        self.wait += time.perf_counter() - t0
+
+    def step_wait(self):
+        t0 = time.perf_counter()
+        out = self.venv.step_wait()
+        self.wait += time.perf_counter() - t0
+        return out
+
+
 class CameraFrameWrapper(gym.Wrapper):
     """Adds the rendered camera frame (uint8 HxWx3, upright) to `info` on reset and every step,
     drawn with the render profile the reward model was trained on (stdr_data.render)."""
