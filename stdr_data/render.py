@@ -17,7 +17,6 @@ Render profiles (part of the data contract: recorded in meta/stdr.json and in th
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 from pathlib import Path
@@ -284,6 +283,8 @@ class CameraRenderer:
         self.close()
 
     def __del__(self) -> None:
-        # Best effort only; explicit close() is the contract.
-        with contextlib.suppress(Exception):
+        # Best effort only; explicit close() is the contract (at interpreter exit even modules are gone).
+        try:  # noqa: SIM105  (contextlib itself may be gone at interpreter exit)
             self.close()
+        except Exception:
+            pass
