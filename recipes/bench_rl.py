@@ -4,6 +4,7 @@ run, with where the time goes.
     python -m recipes.bench_rl --task button-press-v3 \
         --reward-checkpoints ckpt/button-press-v3 ckpt/button-press-v3-fast-64 --runtimes torch onnx \
         --placements workers main --n-envs 4
+    python -m recipes.bench_rl --reward-checkpoints ckpt/bp:torch:workers ckpt/bp-fast-64:onnx:main   # chosen runs
 
 The dense run and every (checkpoint x encoder runtime x placement) combination train PPO with the
 same settings (recipes.train_ppo's) on the same envs; the render profile and image size come from
@@ -152,28 +153,42 @@ def format_table(results: dict[str, dict], n_envs: int) -> str:
     return "\n".join(lines)
 
 
+def combinations(args: Args) -> list[tuple[Path, str, str]]:
+    """(checkpoint, runtime, placement) runs: `PATH` takes every --runtimes x --placements,
+    `PATH:RUNTIME:PLACEMENT` (e.g. ckpt/bp-full:torch:workers) names one run."""
+    from stdr_models.encoders import check_runtime
+
+    out = []
+    for entry in args.reward_checkpoints:
+        parts = str(entry).rsplit(":", 2)
+        if len(parts) == 3:
+            path, runtimes, placements = Path(parts[0]), [parts[1]], [parts[2]]
+        else:
+            path, runtimes, placements = entry, args.runtimes, args.placements
+        for r in runtimes:
+            check_runtime(r)
+        for p in placements:
+            if p not in ("workers", "main"):
+                raise SystemExit(f"placement must be workers or main, got {p!r} ({entry})")
+        out += [(path, r, p) for r in runtimes for p in placements]
+    return out
+
+
 def main(argv=None) -> dict:
     import os
 
     from stdr_data.dataclass_cli import parse_dataclass
-    from stdr_models.encoders import check_runtime
 
     args = parse_dataclass(Args, argv, __doc__)
-    for r in args.runtimes:
-        check_runtime(r)
-    for p in args.placements:
-        if p not in ("workers", "main"):
-            raise SystemExit(f"--placements: expected workers or main, got {p!r}")
+    combinations(args)  # bad runtimes / placements fail before anything runs
     t0 = time.perf_counter()
     results = {"dense": run_one(args, "dense", None, "torch", "workers")}
     print(f"{'dense':>44}: {results['dense']['env_steps_per_s']:7.1f} env-steps/s", flush=True)
-    for ckpt in args.reward_checkpoints:
-        for runtime in args.runtimes:
-            for placement in args.placements:
-                r = run_one(args, "stdr", ckpt, runtime, placement)
-                name = f"{ckpt.name}: {r['setting']}"
-                results[name] = r
-                print(f"{name:>44}: {r['env_steps_per_s']:7.1f} env-steps/s", flush=True)
+    for ckpt, runtime, placement in combinations(args):
+        r = run_one(args, "stdr", ckpt, runtime, placement)
+        name = f"{ckpt.name}: {r['setting']}"
+        results[name] = r
+        print(f"{name:>44}: {r['env_steps_per_s']:7.1f} env-steps/s", flush=True)
     table = format_table(results, args.n_envs)
     header = (f"# python -m recipes.bench_rl {' '.join(map(str, sys.argv[1:] if argv is None else argv))}".rstrip()
               + f"\n# {os.cpu_count()} CPUs, {args.n_envs} envs, {args.iterations} measured PPO iterations of "
