@@ -5,6 +5,8 @@ DEMO_TASK      ?= button-press-v3
 DEMO_OUT       ?= outputs/demo/$(DEMO_TASK)
 # changepoint: the offline fallback annotator; oracle: simulator truth; vlm: needs a VLM server
 DEMO_ANNOTATOR ?= changepoint
+# fast: decimated robot meshes, ~2-3x cheaper frames for conversion and the STDR PPO run (full: as simulated)
+DEMO_RENDER    ?= fast
 PY := .venv/bin/python
 
 setup:
@@ -14,8 +16,8 @@ setup:
 # convert -> annotate -> train reward -> evaluate it on held-out episodes -> short PPO run with it
 # -> learning-curve PNG + table and a Rerun recording of reward curves.
 demo: setup
-	.venv/bin/stdr-data convert metaworld --task $(DEMO_TASK) --episodes 10 --negatives 3 --out $(DEMO_OUT)/data --overwrite --no-progress
-	.venv/bin/stdr-data convert metaworld --task $(DEMO_TASK) --episodes 3 --negatives 2 --seed 1 --out $(DEMO_OUT)/heldout --overwrite --no-progress
+	.venv/bin/stdr-data convert metaworld --task $(DEMO_TASK) --episodes 10 --negatives 3 --render-profile $(DEMO_RENDER) --out $(DEMO_OUT)/data --overwrite --no-progress
+	.venv/bin/stdr-data convert metaworld --task $(DEMO_TASK) --episodes 3 --negatives 2 --seed 1 --render-profile $(DEMO_RENDER) --out $(DEMO_OUT)/heldout --overwrite --no-progress
 	.venv/bin/stdr-data annotate $(DEMO_OUT)/data --annotator $(DEMO_ANNOTATOR)
 	.venv/bin/stdr-data info $(DEMO_OUT)/data
 	$(PY) -m recipes.train_reward --dataset $(DEMO_OUT)/data --out $(DEMO_OUT)/reward --epochs 15 --overwrite
