@@ -210,6 +210,10 @@ def main(argv=None) -> dict:
     device = resolve_device(args.device)
     model = STDRReward.from_pretrained(args.checkpoint, device=device).model
     cfg = model.config
+    from stdr_data.render import check_same_profile, dataset_render_profile
+
+    check_same_profile(cfg.render_profile, f"the checkpoint {args.checkpoint}", dataset_render_profile(args.dataset),
+                       f"the dataset {args.dataset}")
     warnings = fit_warnings(cfg, args.dataset)
     for w in warnings:
         print(f"WARNING: {w}", file=sys.stderr, flush=True)

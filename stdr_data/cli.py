@@ -65,6 +65,9 @@ def _add_convert(sub) -> None:
                     help="comma-separated, from stop-early, miss-grasp, drop, wrong-goal, overshoot (default: "
                          "the kinds that make sense for the task)")
     mw.add_argument("--failure-length", type=int, default=100, help="frames per failure episode")
+    mw.add_argument("--render-profile", default="full", choices=("full", "fast"),
+                    help="fast: decimated visual meshes (~3x faster frames on the CPU); the reward model and RL "
+                         "then render the same way")
 
     ms = sources.add_parser("maniskill", help="ManiSkill 3 scripted experts + random rollouts (the maniskill extra)",
                             formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -117,7 +120,8 @@ def _run_convert_metaworld(args) -> int:
     # Every check that can fail happens here, before any episode is simulated.
     config = MetaWorldConfig(task=args.task, cameras=_cameras(args.camera or ["corner"]), size=args.size,
                              horizon=args.horizon, tail=args.tail, negative_length=args.negative_length,
-                             max_retries=args.max_retries, failure_length=args.failure_length)
+                             max_retries=args.max_retries, failure_length=args.failure_length,
+                             render_profile=args.render_profile)
     kinds = tuple(k.strip() for k in args.failure_kinds.split(",") if k.strip()) if args.failure_kinds else None
     out = convert_metaworld(config, args.out, episodes=args.episodes, negatives=args.negatives, seed=args.seed,
                             resume=args.resume, overwrite=args.overwrite, vcodec=args.vcodec,
