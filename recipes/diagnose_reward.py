@@ -2,6 +2,7 @@
 and OOD resets show up here.
 
     python -m recipes.diagnose_reward runs/button-press-v3/stdr/seed1 --episodes 3
+    python -m recipes.diagnose_reward runs/button-press-v3/dense/seed0 --episodes 10   # any run: hacking share
 
 Replays the run's policy (deterministic, evaluation configurations), renders the reward model's
 camera and prints per episode: success, length, the share of frames the discriminator puts past
@@ -11,6 +12,14 @@ and the env's shaped reward / its scale. A high STDR reward on episodes that nei
 score on the shaped reward is the reward being exploited. `--reward-checkpoint` scores the same
 rollouts with another reward model (e.g. one retrained with the rollouts of recipes.record_policy
 as negatives). Writes diagnose_<checkpoint>[_<reward checkpoint name>].json in the run folder.
+
+For any run (every reward type, every reward form) it also reports the hacking share: the policy is
+replayed in the run's own training envs (its reward, form, hysteresis and absorbing success, built by
+stdr_models.envs.make_vec_env) and the share of the return that was earned in episodes that did not
+succeed, sum over failed episodes of max(R, 0) / sum over all episodes of max(R, 0) with R the episode's
+undiscounted training return (negative returns, possible under the potential form, count as 0). A
+policy that succeeds earns most of its return from the success payment; one that farms the reward
+without finishing earns all of it there (share 1). Written to hacking_<checkpoint>.json.
 """
 
 from __future__ import annotations
@@ -31,6 +40,45 @@ class Args:
     seed: int = 10_000  # the training-time evaluation configurations
     reward_checkpoint: Path | None = None  # default: the run's own reward model
     device: str = "cpu"
+    hacking_episodes: int | None = None  # episodes for the hacking share (default: --episodes)
+
+
+def hacking_share(run: Path, checkpoint: str = "last", episodes: int = 10, seed: int = 10_000,
+                  device: str = "cpu") -> dict:
+    """The share of the run's training return earned without success, on `episodes` replays of its
+    deterministic policy (seeds seed + i) in its own training envs (same reward, form, absorbing success)."""
+    from recipes.record_policy import load_policy
+    from recipes.train_ppo import load_args, resolve_args
+    from stdr_models.envs import EnvSpec, make_vec_env
+
+    args = resolve_args(load_args(run))
+    act = load_policy(run, checkpoint)
+    venv, _ = make_vec_env(EnvSpec(args.env, args.task, args.horizon), args.reward, n_envs=1, seed=seed,
+                           checkpoint=args.reward_checkpoint, device=device, gamma=args.gamma,
+                           success_reward=args.success_reward, render_size=args.render_size, vec="dummy",
+                           reward_form=args.reward_form, reward_cap=args.reward_cap,
+                           stage_hysteresis=args.stage_hysteresis)
+    rows = []
+    try:
+        for i in range(episodes):
+            venv.seed(seed + i)
+            obs = venv.reset()
+            ret, length, done = 0.0, 0, False
+            while not done:
+                obs, r, dones, infos = venv.step(act(obs[0])[None])
+                ret, length, done = ret + float(r[0]), length + 1, bool(dones[0])
+            rows.append({"episode": i, "success": bool(infos[0].get("is_success", False)), "return": ret,
+                         "length": length})
+    finally:
+        venv.close()
+    pos = np.array([max(r["return"], 0.0) for r in rows])
+    failed = np.array([not r["success"] for r in rows])
+    total = float(pos.sum())
+    return {"run": str(run), "checkpoint": checkpoint, "reward": args.reward, "reward_form": args.reward_form,
+            "stage_hysteresis": args.stage_hysteresis, "episodes": episodes,
+            "success_rate": float(np.mean(~failed)) if rows else float("nan"),
+            "return_without_success": float(pos[failed].sum()), "return_total": total,
+            "hacking_share": float(pos[failed].sum() / total) if total > 0 else 0.0, "per_episode": rows}
 
 
 def diagnose(run: Path, checkpoint: str = "last", episodes: int = 3, seed: int = 10_000,
@@ -86,6 +134,16 @@ def main(argv=None) -> list[dict]:
     if argv and not argv[0].startswith("-"):
         argv = ["--run", *argv]
     args = parse_dataclass(Args, argv, __doc__)
+    from recipes.train_ppo import load_args
+    from stdr_models.envs import STDR_VARIANTS
+
+    hack = hacking_share(args.run, args.checkpoint, args.hacking_episodes or args.episodes, args.seed, args.device)
+    print(f"hacking share ({hack['reward']}, form {hack['reward_form']}, {hack['episodes']} episodes, success "
+          f"{hack['success_rate']:.2f}): {hack['hacking_share']:.3f} of the return "
+          f"({hack['return_without_success']:.1f} of {hack['return_total']:.1f}) earned without success")
+    (args.run / f"hacking_{args.checkpoint}.json").write_text(json.dumps(hack, indent=2) + "\n")
+    if load_args(args.run).reward not in STDR_VARIANTS:
+        return [hack]
     rows = diagnose(args.run, args.checkpoint, args.episodes, args.seed, args.device, args.reward_checkpoint)
     for r in rows:
         print(f"episode {r['episode']}: success {r['success']}, {r['length']} steps, past stage 0 "

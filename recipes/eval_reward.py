@@ -5,6 +5,8 @@ expert from random/failed episodes by mean reward. Prints and saves JSON + a PNG
     python -m recipes.eval_reward --checkpoint checkpoints/pick-place --dataset data/pick-place-heldout
 
 Stage accuracy is also given with a 2-frame slack at boundaries (MetaWorld runs at 80 fps: 25 ms).
+`stage_flips`: how often the (gated) stage changes per episode, as paid online without hysteresis
+(m1) and with `--stage-hysteresis 3` (m3), beside the truth's flips on the expert episodes.
 VOC and AUROC are computed on the model's own reward (the 1.0-on-success override is left out, so
 the success flag cannot carry the score); `reward_with_success` curves are plotted too.
 """
@@ -91,7 +93,21 @@ def evaluate(model, episodes, device: str) -> tuple[dict, dict]:
         "ood_reset_rate_expert": float(np.mean(np.concatenate([scores[e.episode]["vae_error"] > cfg.delta
                                                                for e in experts]))) if experts else None,
     }
+    report["stage_flips"] = stage_flip_report(scores, episodes)
     return report, scores
+
+
+def stage_flip_report(scores: dict, episodes) -> dict:
+    """Stage flips per episode (and per frame) with hysteresis m in {1, 3}, experts and the others apart;
+    the experts' truth flips for reference (a clean expert changes stage K - 1 times)."""
+    from stdr_models.reward_forms import flip_summary, stage_flips
+
+    experts = [e for e in episodes if e.kind == "expert"]
+    others = [e for e in episodes if e.kind != "expert"]
+    truth = [stage_flips(e.truth_stage) for e in experts if e.truth_stage is not None]
+    return {"expert": flip_summary([scores[e.episode]["stage"] for e in experts]),
+            "negative": flip_summary([scores[e.episode]["stage"] for e in others]),
+            "expert_truth_flips_per_episode": float(np.mean(truth)) if truth else None}
 
 
 def plot(scores: dict, episodes, title: str, path: Path) -> None:

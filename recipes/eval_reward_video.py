@@ -14,7 +14,8 @@ Rewards are per frame from each method's online API, without any success signal;
 value -||φ(o_t) - φ(g)|| (its reward is that value's change). Every method's curves are min-max
 normalised over all its clips so the methods share an axis. Writes reward_video.png and
 reward_video.json (final normalised reward on successes vs failures and the AUROCs separating them
-by it and by the value-order correlation, overall and per kind of failure, per clip).
+by it and by the value-order correlation, overall and per kind of failure, per clip; for STDR the
+stage flips per clip with and without online hysteresis, m in {1, 3}: `stage_flips`).
 """
 
 from __future__ import annotations
@@ -52,11 +53,26 @@ def stdr_features(reward, frames: np.ndarray, batch: int = 64):
     return torch.cat([reward.encode(frames[i : i + batch]) for i in range(0, len(frames), batch)])
 
 
-def stdr_curve(reward, feats) -> np.ndarray:
-    """Reward per frame through the online API (window history included), from encoded features."""
+def stdr_curve(reward, feats, stages: list | None = None) -> np.ndarray:
+    """Reward per frame through the online API (window history included), from encoded features;
+    `stages` (a list) receives the gated stage of every frame."""
     reward.reset()
     reward.prime_features([0], feats[:1])
-    return np.array([reward.score_features(f[None])[0] for f in feats])
+    out = []
+    for f in feats:
+        out.append(reward.score_features(f[None])[0])
+        if stages is not None:
+            stages.append(int(reward.last.stage[0]))
+    return np.array(out)
+
+
+def stage_flip_report(stages: dict[str, list[int]]) -> dict:
+    """STDR's stage flips on the successful clips (the full ones), with hysteresis m in {1, 3}."""
+    from stdr_models.reward_forms import flip_summary, hysteresis_stages, stage_flips
+
+    return {**flip_summary([np.array(s) for s in stages.values()]),
+            "per_clip": {c: {f"m{m}": stage_flips(hysteresis_stages(np.array(s), m)) for m in (1, 3)}
+                         | {"frames": len(s)} for c, s in stages.items()}}
 
 
 def goal_embeddings(reward, frames: np.ndarray, batch: int = 16):
@@ -134,6 +150,7 @@ def main(argv=None) -> dict:
     if not methods:
         raise SystemExit("nothing to evaluate: give --checkpoint and/or --vip / --liv")
     curves: dict[str, dict[str, list]] = {m: {"success": [], "failure": []} for m in methods}
+    stdr_stages: dict[str, list[int]] = {}  # clip -> STDR's stage per frame (the full clip)
     for clip in clips:
         if per_clip:
             methods["STDR"] = STDRReward.from_pretrained(per_clip[clip.path.name], device=args.device)
@@ -147,7 +164,9 @@ def main(argv=None) -> dict:
                      " reversed": np.arange(n)[::-1].copy()}
             if name == "STDR":  # the curve depends on the window history: re-run it on the encoded features
                 feats = stdr_features(reward, frames)
-                scored = {suffix: stdr_curve(reward, feats[idx]) for suffix, idx in parts.items()}
+                stdr_stages[clip.path.name] = []
+                scored = {suffix: stdr_curve(reward, feats[idx], stdr_stages[clip.path.name] if not suffix else None)
+                          for suffix, idx in parts.items()}
             else:
                 emb = goal_embeddings(reward, frames)
                 per_frame = goal_curve(reward, emb)
@@ -210,6 +229,8 @@ def main(argv=None) -> dict:
             "clips": [c for c, _ in curves[name]["success"]],
             "per_clip": {label: {"final": final, "voc": voc} for label, (final, voc) in scores.items()},
         }
+    if stdr_stages:
+        summary["STDR"]["stage_flips"] = stage_flip_report(stdr_stages)
     fig.tight_layout()
     args.out.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out / "reward_video.png", dpi=110)

@@ -6,7 +6,8 @@
 Each run folder holds config.json (task, reward, seed) and eval.csv. Curves: success rate vs env
 steps, mean ± std across seeds, one panel per task, one line per reward (the paper's Fig. 3 style).
 Table: final (last evaluation) and best (max over evaluations) success per task and reward,
-mean ± std over seeds.
+mean ± std over seeds. Learned rewards are told apart by their reward form and stage hysteresis
+(`stdr:potential`, `stdr:paper:m3`; runs from before the forms count as `paper`).
 """
 
 from __future__ import annotations
@@ -60,9 +61,24 @@ def find_runs(root: Path, metric: str = "eval_success_rate") -> list[Run]:
             raise KeyError(f"{csv_path}: no column {metric!r} (columns: {', '.join(rows[0])})")
         steps = np.array([float(r["steps"]) for r in rows])
         values = np.array([float(r[metric]) for r in rows])
-        runs.append(Run(cfg["task"], cfg["reward"], int(cfg["seed"]), steps, values, csv_path.parent,
+        runs.append(Run(cfg["task"], run_reward(cfg), int(cfg["seed"]), steps, values, csv_path.parent,
                         bool(steps[-1] >= cfg["total_steps"])))
     return runs
+
+
+def run_reward(cfg: dict) -> str:
+    """The run's reward with its form for learned rewards: `stdr:capped`, `stdr:potential:m3`."""
+    reward = cfg["reward"]
+    if reward in ("sparse", "dense", "dp"):
+        return reward
+    key = f"{reward}:{cfg.get('reward_form') or 'paper'}"
+    m = int(cfg.get("stage_hysteresis", 1) or 1)
+    return f"{key}:m{m}" if m > 1 else key
+
+
+def reward_label(reward: str) -> str:
+    base, *rest = reward.split(":")
+    return LABELS.get(base, base) + (f" ({', '.join(rest)})" if rest else "")
 
 
 def group(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
@@ -81,7 +97,8 @@ def mean_curve(runs: list[Run]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def reward_sort_key(reward: str) -> tuple[int, str]:
-    return (REWARD_ORDER.index(reward) if reward in REWARD_ORDER else len(REWARD_ORDER), reward)
+    base = reward.split(":")[0]
+    return (REWARD_ORDER.index(base) if base in REWARD_ORDER else len(REWARD_ORDER), reward)
 
 
 def summary_rows(groups: dict[tuple[str, str], list[Run]]) -> list[dict]:
@@ -99,7 +116,7 @@ def write_table(rows: list[dict], md_path: Path, csv_path: Path, metric: str = "
     name = "success" if metric == "eval_success_rate" else metric
     lines = [f"| task | reward | seeds | steps | final {name} | best {name} |", "|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['task']} | {LABELS.get(r['reward'], r['reward'])} | {r['seeds']} | {r['steps']} | "
+        lines.append(f"| {r['task']} | {reward_label(r['reward'])} | {r['seeds']} | {r['steps']} | "
                      f"{r['final_mean']:.2f} ± {r['final_std']:.2f} | {r['best_mean']:.2f} ± {r['best_std']:.2f} |")
     md_path.write_text("\n".join(lines) + "\n")
     with csv_path.open("w", newline="") as f:
@@ -122,7 +139,7 @@ def plot(groups: dict[tuple[str, str], list[Run]], path: Path, metric: str) -> N
         for reward in sorted({r for t, r in groups if t == task}, key=reward_sort_key):
             runs = groups[(task, reward)]
             x, m, s = mean_curve(runs)
-            line, = ax.plot(x, m, label=f"{LABELS.get(reward, reward)} (n={len(runs)})")
+            line, = ax.plot(x, m, label=f"{reward_label(reward)} (n={len(runs)})")
             ax.fill_between(x, np.clip(m - s, 0, None), m + s, color=line.get_color(), alpha=0.2)
         ax.set_title(task)
         ax.set_xlabel("environment steps")

@@ -6,6 +6,11 @@
     python -m recipes.train_ppo --run-dir runs/drawer-open-v3/stdr/seed0 --resume   # continue a run
     python -m recipes.train_ppo --run-dir runs/drawer-open-v3/stdr/seed0 --resume --total-steps 200000
     python -m recipes.train_ppo --env maniskill --task PushCube-v1 --reward dense --config cpu-small
+    python -m recipes.train_ppo --task button-press-v3 --reward stdr --reward-checkpoint ckpt/bp --reward-form paper
+
+Learned rewards (STDR, VIP, LIV) take a reward form (`--reward-form paper | capped | potential`,
+stdr_models.reward_forms; the default is recorded in config.json) and STDR a stage hysteresis
+(`--stage-hysteresis m`: a higher stage is paid after m consecutive predictions of it).
 
 The policy observes the state vector; the reward model (STDR variants only) sees the rendered
 camera it was trained on. Rewards share one scale, [0, 1] with 1.0 on success; episodes end at
@@ -55,6 +60,9 @@ class Args:
     task: str = "drawer-open-v3"
     reward: str = "stdr"  # stdr | stdr-stage-only | stdr-progress-only | stdr-no-grasp | sparse | dense | vip | liv
     reward_checkpoint: Path | None = None  # STDR (or VIP/LIV, recipes.train_goal_reward) checkpoint folder
+    reward_form: str | None = None  # learned rewards: paper | capped | potential (None: the default, recorded)
+    reward_cap: float | None = None  # capped form: the non-success reward's ceiling c < 1 (None: the default)
+    stage_hysteresis: int = 1  # STDR: consecutive predictions before a higher stage is paid (1: none)
     config: str | None = None  # a budget preset: cpu-small | paper
     seed: int = 0
     total_steps: int = 100_000  # environment steps (over all envs)
@@ -92,6 +100,11 @@ class Args:
         from stdr_models.envs import check_reward
 
         check_reward(self.reward)
+        if self.reward_form is not None or self.reward_cap is not None or self.stage_hysteresis != 1:
+            from stdr_models.reward_forms import DEFAULT_REWARD_CAP, check_reward_form
+
+            check_reward_form(self.reward_form or "paper", DEFAULT_REWARD_CAP if self.reward_cap is None
+                              else self.reward_cap, self.stage_hysteresis)
         if self.config is not None and self.config not in CONFIGS:
             raise ValueError(f"unknown --config {self.config!r}; choose one of {', '.join(CONFIGS)}")
         if self.total_steps < 1 or self.n_envs < 1 or self.eval_every < 1 or self.eval_episodes < 0:
@@ -100,12 +113,19 @@ class Args:
 
 def resolve_args(args: Args) -> Args:
     """Apply the --config preset, then the platform's settings, to the fields left at their defaults;
-    fill in the run folder."""
+    fill in the reward form (learned rewards) and the run folder."""
+    from stdr_models.envs import needs_images
+
     defaults = Args(reward=args.reward)
     preset = (CONFIGS[args.config] if args.config is not None else {}) | PLATFORM_SETTINGS.get(args.env, {})
     for key, value in preset.items():
         if getattr(args, key) == getattr(defaults, key):
             setattr(args, key, value)
+    if needs_images(args.reward):  # record the form actually used
+        from stdr_models.reward_forms import DEFAULT_REWARD_CAP, DEFAULT_REWARD_FORM
+
+        args.reward_form = args.reward_form or DEFAULT_REWARD_FORM
+        args.reward_cap = DEFAULT_REWARD_CAP if args.reward_cap is None else args.reward_cap
     if args.run_dir is None:
         args.run_dir = args.out / args.task / args.reward / f"seed{args.seed}"
     return args
@@ -129,6 +149,8 @@ def load_args(run_dir: Path) -> Args:
     for key in ("reward_checkpoint", "out", "run_dir"):
         if d.get(key) is not None:
             d[key] = Path(d[key])
+    if "reward_form" not in d and d.get("reward") not in ("sparse", "dense"):
+        d["reward_form"] = "paper"  # runs from before the reward forms were trained on the paper's form
     return Args(**d)
 
 
@@ -293,7 +315,9 @@ def main(argv=None) -> Path:
     spec = EnvSpec(args.env, args.task, args.horizon)
     venv, stdr = make_vec_env(spec, args.reward, n_envs=args.n_envs, seed=args.seed, checkpoint=args.reward_checkpoint,
                               device=device, gamma=args.gamma, success_reward=args.success_reward,
-                              render_size=args.render_size, vec=args.vec, encode_in_workers=args.encode_in_workers)
+                              render_size=args.render_size, vec=args.vec, encode_in_workers=args.encode_in_workers,
+                              reward_form=args.reward_form, reward_cap=args.reward_cap,
+                              stage_hysteresis=args.stage_hysteresis)
     start_steps, best = 0, -1.0
     if args.resume:
         venv = VecNormalize.load(str(run_dir / "last_vecnormalize.pkl"), venv)

@@ -111,10 +111,17 @@ def build_config(args: Args, device: str):
 
 def main(argv=None) -> Path:
     from stdr_data.dataclass_cli import parse_dataclass
+
+    return train(parse_dataclass(Args, argv, __doc__))
+
+
+def train(args: Args, extra_negatives: list | None = None, extra_sources: dict | None = None) -> Path:
+    """The recipe on parsed arguments. `extra_negatives`: episodes already loaded (load_negatives) to add
+    beside those of `args.negatives`, e.g. a selection of them (recipes.refine_reward), recorded in the
+    report with `extra_sources` (path -> fingerprint)."""
     from stdr_models.features import VIEWS, dataset_fingerprint, load_episodes
     from stdr_models.training import train_stdr
 
-    args = parse_dataclass(Args, argv, __doc__)
     device = resolve_device(args.device)
     if args.out.exists() and any(args.out.iterdir()) and not args.overwrite:
         raise SystemExit(f"{args.out} exists: pass --overwrite to replace it")
@@ -126,12 +133,13 @@ def main(argv=None) -> Path:
                              cache_dir=args.cache_dir)
     extra = [e for path in args.negatives
              for e in load_negatives(path, camera, size, args.encoder, not args.random_encoder, device, args.cache_dir)]
+    extra += list(extra_negatives or [])
     t1 = time.perf_counter()
     model, report = train_stdr(cfg, episodes + extra, device=device, steps=args.steps)
     t2 = time.perf_counter()
     model.save_pretrained(args.out)
     report |= {"dataset": str(args.dataset), "encode_seconds": t1 - t0,
-               "extra_negatives": {str(p): dataset_fingerprint(p) for p in args.negatives},
+               "extra_negatives": {str(p): dataset_fingerprint(p) for p in args.negatives} | (extra_sources or {}),
                "extra_negative_episodes": len(extra), "train_seconds": t2 - t1,
                "episodes": len(episodes), "experts": sum(e.kind == "expert" for e in episodes), "device": device}
     (args.out / "train_report.json").write_text(json.dumps(report, indent=2))

@@ -80,8 +80,10 @@ class EnvSpec:
                                 truth=truth)
 
 
-def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1) -> STDRReward:
-    """The STDR checkpoint as the online reward, with the ablation `reward` asks for."""
+def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1,
+                     **form) -> STDRReward:
+    """The STDR checkpoint as the online reward, with the ablation `reward` asks for; `form`: STDRReward's
+    reward-form and hysteresis arguments (form, gamma, cap, hysteresis)."""
     from stdr_models.configuration_stdr import STDRConfig  # noqa: F401  (registers "stdr")
     from stdr_models.modeling_stdr import STDRRewardModel, load_config
     from stdr_models.online import resolve_device
@@ -101,12 +103,13 @@ def load_stdr_reward(reward: str, checkpoint: str | Path, *, device: str = "auto
         setattr(config, key, value)
     config.device = resolve_device(device)
     model = STDRRewardModel.from_pretrained(checkpoint, config=config)
-    return STDRReward(model.to(config.device), num_envs)
+    return STDRReward(model.to(config.device), num_envs, **form)
 
 
-def load_goal_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1) -> GoalReward:
+def load_goal_reward(reward: str, checkpoint: str | Path, *, device: str = "auto", num_envs: int = 1,
+                     **form) -> GoalReward:
     """A VIP/LIV checkpoint as the online reward; its method must be the one asked for."""
-    goal = GoalReward.from_pretrained(checkpoint, device=device, num_envs=num_envs)
+    goal = GoalReward.from_pretrained(checkpoint, device=device, num_envs=num_envs, **form)
     if goal.config.method != reward:
         raise ValueError(f"{checkpoint} is a {goal.config.method} reward, not {reward}")
     return goal
@@ -129,14 +132,29 @@ def _env_fn(spec: EnvSpec, reward: str, camera: str | None, size: int | None, en
 
 def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoint: str | Path | None = None,
                  device: str = "auto", gamma: float = 0.99, success_reward: str = "absorbing",
-                 render_size: int | None = None, vec: str = "subproc",
-                 encode_in_workers: bool = True) -> tuple[VecEnv, STDRReward | GoalReward | None]:
+                 render_size: int | None = None, vec: str = "subproc", encode_in_workers: bool = True,
+                 reward_form: str | None = None, reward_cap: float | None = None,
+                 stage_hysteresis: int = 1) -> tuple[VecEnv, STDRReward | GoalReward | None]:
     """Training envs: task env -> (camera) -> vectorised -> reward -> absorbing success -> VecMonitor.
 
     With SubprocVecEnv and `encode_in_workers`, each worker renders and encodes its own frames (the
     encoder runs in parallel across workers; the main process runs only the small heads). Returns
-    the VecEnv and the learned reward it scores with (STDR or VIP/LIV; None for env rewards)."""
+    the VecEnv and the learned reward it scores with (STDR or VIP/LIV; None for env rewards).
+    `reward_form` / `reward_cap` / `stage_hysteresis` (stdr_models.reward_forms) shape the learned
+    rewards; None: the default form. The env rewards (sparse, dense) take none of them."""
+    from stdr_models.reward_forms import DEFAULT_REWARD_CAP, DEFAULT_REWARD_FORM, check_reward_form
+
     check_reward(reward)
+    if reward in ENV_REWARDS:
+        if reward_form is not None or reward_cap is not None or stage_hysteresis != 1:
+            raise ValueError(f"--reward {reward} is the env's own reward: --reward-form, --reward-cap and "
+                             "--stage-hysteresis apply to learned rewards (stdr*, vip, liv) only")
+    else:
+        reward_form = reward_form or DEFAULT_REWARD_FORM
+        reward_cap = DEFAULT_REWARD_CAP if reward_cap is None else reward_cap
+        check_reward_form(reward_form, reward_cap, stage_hysteresis)
+        if reward in GOAL_REWARDS and stage_hysteresis != 1:
+            raise ValueError(f"--stage-hysteresis applies to STDR rewards (stages); {reward} has none")
     if success_reward not in ("absorbing", "once"):
         raise ValueError(f"success_reward must be 'absorbing' or 'once', got {success_reward!r}")
     if vec not in ("subproc", "dummy"):
@@ -148,9 +166,11 @@ def make_vec_env(spec: EnvSpec, reward: str, *, n_envs: int, seed: int, checkpoi
         if checkpoint is None:
             raise ValueError(f"--reward {reward} needs --reward-checkpoint (a {reward} checkpoint folder)")
         if reward in GOAL_REWARDS:
-            stdr = load_goal_reward(reward, checkpoint, device=device, num_envs=n_envs)
+            stdr = load_goal_reward(reward, checkpoint, device=device, num_envs=n_envs, form=reward_form,
+                                    gamma=gamma, cap=reward_cap)
         else:
-            stdr = load_stdr_reward(reward, checkpoint, device=device, num_envs=n_envs)
+            stdr = load_stdr_reward(reward, checkpoint, device=device, num_envs=n_envs, form=reward_form,
+                                    gamma=gamma, cap=reward_cap, hysteresis=stage_hysteresis)
         camera, size = stdr.config.camera, render_size or stdr.image_size
         if reward in STDR_VARIANTS and subproc and encode_in_workers and stdr.device.type == "cpu":
             encoder = {"encoder": stdr.config.encoder, "pretrained": stdr.config.encoder_pretrained,

@@ -76,9 +76,15 @@ class GoalRewardModel(nn.Module):
             return self.head(self.embed_frozen(frames))
 
     def reward(self, emb: Tensor, prev: Tensor) -> Tensor:
+        if self.config.method == "vip":
+            return self.value(emb) - self.value(prev)
+        return self.value(emb)
+
+    def value(self, emb: Tensor) -> Tensor:
+        """The per-frame score: VIP's S(o; g) = -||φ(o) - φ(g)||, LIV's cos(φ(o), φ(g))."""
         g = self.goal[None]
         if self.config.method == "vip":
-            return -torch.linalg.norm(emb - g, dim=-1) + torch.linalg.norm(prev - g, dim=-1)
+            return -torch.linalg.norm(emb - g, dim=-1)
         return F.cosine_similarity(emb, g, dim=-1)
 
     def save_pretrained(self, path: str | Path) -> Path:
@@ -148,21 +154,34 @@ def tcl_finetune(model: GoalRewardModel, episodes: list[Tensor], *, steps: int, 
 
 class GoalReward:
     """Online VIP/LIV reward for N envs: frames (N, H, W, 3) uint8, success (N,) -> rewards (N,).
-    Keeps each env's previous embedding (VIP's reward is a difference); 1.0 on success."""
+    Keeps each env's previous embedding (VIP's reward is a difference); 1.0 on success.
 
-    def __init__(self, model: GoalRewardModel, num_envs: int = 1) -> None:
+    Reward forms (stdr_models.reward_forms): `paper` is each method's own reward; `potential` shapes
+    with Phi = the method's score (VIP: S(o; g), so r = success + gamma S(o') - S(o), VIP's own
+    difference with the discount; LIV: the cosine); `capped` applies to LIV only (c * max(cos, 0)):
+    VIP's score is unbounded."""
+
+    def __init__(self, model: GoalRewardModel, num_envs: int = 1, *, form: str = "paper", gamma: float = 0.99,
+                 cap: float | None = None) -> None:
+        from stdr_models.reward_forms import DEFAULT_REWARD_CAP, RewardShaper
+
+        if form == "capped" and model.config.method == "vip":
+            raise ValueError("--reward-form capped does not apply to VIP (its score is unbounded): use paper or "
+                             "potential")
         self.model = model.eval()
         self.config = model.config
         self.num_envs = num_envs
         self.device = model.device
         self._prev = torch.zeros(num_envs, model.goal.shape[0], device=self.device)
         self._fresh = torch.ones(num_envs, dtype=torch.bool, device=self.device)
+        self.shaper = RewardShaper(num_envs, form, gamma=gamma, cap=DEFAULT_REWARD_CAP if cap is None else cap,
+                                   device=self.device)
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, *, device: str = "auto", num_envs: int = 1) -> GoalReward:
+    def from_pretrained(cls, path: str | Path, *, device: str = "auto", num_envs: int = 1, **form) -> GoalReward:
         from stdr_models.online import resolve_device
 
-        return cls(GoalRewardModel.from_pretrained(path, resolve_device(device)), num_envs)
+        return cls(GoalRewardModel.from_pretrained(path, resolve_device(device)), num_envs, **form)
 
     @property
     def image_size(self) -> int:
@@ -172,6 +191,7 @@ class GoalReward:
         from stdr_models.online import mark_fresh
 
         mark_fresh(self._fresh, env_ids)
+        self.shaper.reset(env_ids)
 
     @torch.no_grad()
     def prime(self, env_ids, frames: np.ndarray) -> None:
@@ -179,6 +199,8 @@ class GoalReward:
         if len(ids):
             self._prev[ids] = self.model.embed(frames)
             self._fresh[ids] = False
+            if self.shaper.form == "potential":
+                self.shaper.reset(ids, self.model.value(self._prev[ids]))
 
     @torch.no_grad()
     def __call__(self, frames: np.ndarray, success: np.ndarray | None = None) -> np.ndarray:
@@ -187,8 +209,13 @@ class GoalReward:
                              f"{frames.shape}")
         emb = self.model.embed(frames)
         prev = torch.where(self._fresh[:, None], emb, self._prev)
-        r = self.model.reward(emb, prev)
         self._prev, self._fresh = emb, torch.zeros_like(self._fresh)
-        if success is not None:
-            r = torch.where(torch.as_tensor(np.asarray(success), device=self.device).bool(), torch.ones_like(r), r)
+        s = None if success is None else torch.as_tensor(np.asarray(success), device=self.device).bool()
+        if self.shaper.form == "paper":
+            r = self.model.reward(emb, prev)
+            if s is not None:
+                r = torch.where(s, torch.ones_like(r), r)
+        else:
+            value = self.model.value(emb)
+            r = self.shaper(value.clamp_min(0.0) if self.shaper.form == "capped" else value, s)
         return r.cpu().numpy().astype(np.float32)

@@ -4,17 +4,21 @@
 window of the last L features per environment feeds the stage discriminator, the VAE and the
 fusion. After `reset(env_ids)` an environment's window is refilled with its next frame (as the
 training windows are padded with an episode's first frame). Deterministic; batched; CPU here,
-CUDA when present.
+CUDA when present. The value (k + p)/K becomes the RL reward by a form (`stdr_models.reward_forms`:
+paper, capped, potential), optionally after stage hysteresis (a higher stage is paid after m
+consecutive predictions of it).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from stdr_models.modeling_stdr import STDROutput, STDRRewardModel
+from stdr_models.reward_forms import DEFAULT_REWARD_CAP, RewardShaper, StageHysteresis
 
 
 def resolve_device(device: str) -> str:
@@ -41,7 +45,11 @@ def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
 
 
 class STDRReward:
-    def __init__(self, model: STDRRewardModel, num_envs: int = 1) -> None:
+    """`form`, `gamma`, `cap`: the reward form (paper: (k + p)/K, 1.0 on success, the model's own
+    reward); `hysteresis`: m consecutive predictions before a higher stage is paid (1: none)."""
+
+    def __init__(self, model: STDRRewardModel, num_envs: int = 1, *, form: str = "paper", gamma: float = 0.99,
+                 cap: float = DEFAULT_REWARD_CAP, hysteresis: int = 1) -> None:
         self.model = model.eval()
         self.config = model.config
         self.num_envs = num_envs
@@ -49,16 +57,20 @@ class STDRReward:
         self._encoder = model.encoder()
         self._window = torch.zeros(num_envs, self.config.window, self.config.feature_dim, device=self.device)
         self._fresh = torch.ones(num_envs, dtype=torch.bool, device=self.device)
+        self.shaper = RewardShaper(num_envs, form, gamma=gamma, cap=cap, device=self.device)
+        self.hysteresis = StageHysteresis(num_envs, hysteresis, device=self.device)
         self.last: STDROutput | None = None
+        self.last_value: torch.Tensor | None = None  # (k + p)/K of the paid stage, before the form
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, *, device: str = "auto", num_envs: int = 1) -> STDRReward:
+    def from_pretrained(cls, path: str | Path, *, device: str = "auto", num_envs: int = 1,
+                        **form) -> STDRReward:
         from stdr_models.modeling_stdr import load_config
 
         config = load_config(path)
         config.device = resolve_device(device)
         model = STDRRewardModel.from_pretrained(path, config=config)
-        return cls(model.to(config.device), num_envs)
+        return cls(model.to(config.device), num_envs, **form)
 
     @property
     def image_size(self) -> int:
@@ -67,6 +79,8 @@ class STDRReward:
     def reset(self, env_ids=None) -> None:
         """Start new episodes in these environments (all when None)."""
         mark_fresh(self._fresh, env_ids)
+        self.hysteresis.reset(env_ids)
+        self.shaper.reset(env_ids)
 
     @torch.no_grad()
     def prime(self, env_ids, frames: np.ndarray) -> None:
@@ -84,6 +98,12 @@ class STDRReward:
         feats = torch.as_tensor(np.asarray(feats), dtype=torch.float32, device=self.device)
         self._window[ids] = feats[:, None].expand(-1, self.config.window, -1)
         self._fresh[ids] = False
+        self.hysteresis.reset(ids)
+        if self.shaper.form == "potential":  # Phi(s_0): the reset frame's value, as the hysteresis would pay it
+            out = self.model.score(self._window[ids])
+            stage = out.stage if self.hysteresis.m == 1 else torch.zeros_like(out.stage)
+            self.shaper.reset(ids, self._value(stage, torch.where(stage == out.stage, out.progress,
+                                                                  torch.zeros_like(out.progress))))
 
     @torch.no_grad()
     def encode(self, frames: np.ndarray) -> torch.Tensor:
@@ -117,5 +137,14 @@ class STDRReward:
         self._window = w
         self._fresh = torch.zeros_like(fresh)
         s = None if success is None else torch.as_tensor(np.asarray(success), device=self.device)
-        self.last = self.model.score(w, s)
-        return self.last.reward.cpu().numpy().astype(np.float32)
+        out = self.model.score(w, s)
+        stage, progress = self.hysteresis(out.stage, out.progress)
+        self.last_value = self._value(stage, progress)
+        reward = self.shaper(self.last_value, s)
+        self.last = dataclasses.replace(out, reward=reward, stage=stage, progress=progress)
+        return reward.cpu().numpy().astype(np.float32)
+
+    def _value(self, stage: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
+        """(k + p)/K in [0, 1], as STDRRewardModel.score computes it (without the success override)."""
+        value = ((stage.float() + progress) / float(self.model.k_eff)).clamp(0.0, 1.0)
+        return torch.nan_to_num(value, nan=0.0, posinf=1.0, neginf=0.0)

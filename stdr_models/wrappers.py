@@ -196,7 +196,9 @@ class AbsorbingSuccess(VecEnvWrapper):
     Episodes end at success. With a dense reward in [0, 1], a single 1.0 at the end would make
     hovering just short of success worth more than succeeding (~0.99/(1-gamma) vs 1.0), so
     policies learn to avoid finishing; treating success as an absorbing state with reward 1 removes
-    that trap for every reward type alike."""
+    that trap for every reward type alike. The success step's reward (1.0, or 1 - Phi(s) under the
+    potential form, stdr_models.reward_forms) gets 1/(1-gamma) - 1 added: it is the first step of
+    the absorbing state's stream of 1s."""
 
     def __init__(self, venv, gamma: float) -> None:
         super().__init__(venv)
@@ -211,5 +213,5 @@ class AbsorbingSuccess(VecEnvWrapper):
         obs, rewards, dones, infos = self.venv.step_wait()
         for i in np.flatnonzero(dones):
             if info_success(infos[i]) and not infos[i].get("TimeLimit.truncated", False):
-                rewards[i] = self.bonus
+                rewards[i] += self.bonus - 1.0
         return obs, rewards, dones, infos

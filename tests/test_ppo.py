@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from recipes import plot_curves, train_ppo
+from stdr_models.reward_forms import DEFAULT_REWARD_FORM
 
 TINY = ["--task", "pick-place-v3", "--total-steps", "256", "--n-envs", "2", "--n-steps", "64", "--batch-size", "64",
         "--n-epochs", "1", "--eval-every", "128", "--eval-episodes", "1", "--horizon", "20", "--device", "cpu",
@@ -171,11 +172,13 @@ def test_plot_curves_on_recipe_csvs(tmp_path):
                 train_ppo.append_eval_csv(args.run_dir / "eval.csv", row)
     rows = plot_curves.main([str(tmp_path), "--out", str(tmp_path / "report")])
     by = {(r["task"], r["reward"]): r for r in rows}
-    assert by[("button-press-v3", "stdr")]["final_mean"] == pytest.approx(0.75)
-    assert by[("button-press-v3", "stdr")]["best_mean"] == pytest.approx(1.0)
+    stdr = f"stdr:{DEFAULT_REWARD_FORM}"  # learned rewards are told apart by their reward form
+    assert by[("button-press-v3", stdr)]["final_mean"] == pytest.approx(0.75)
+    assert by[("button-press-v3", stdr)]["best_mean"] == pytest.approx(1.0)
     assert by[("button-press-v3", "sparse")]["best_std"] == pytest.approx(0.1)
     assert by[("drawer-open-v3", "dense")]["final_mean"] == pytest.approx(0.8)
-    assert [r["reward"] for r in rows[:2]] == ["stdr", "sparse"], "STDR first within a task"
+    assert [r["reward"] for r in rows[:2]] == [stdr, "sparse"], "STDR first within a task"
+    assert f"| button-press-v3 | STDR ({DEFAULT_REWARD_FORM}) | 2 |" in (tmp_path / "report" / "summary.md").read_text()
     png = tmp_path / "report" / "curves.png"
     assert png.stat().st_size > 10_000
     md = (tmp_path / "report" / "summary.md").read_text()
@@ -210,9 +213,18 @@ def test_diagnose_reward_on_the_policys_rollouts(tiny_model, tmp_path):
     assert r["length"] == 20 and 0.0 <= r["reset_by_vae"] <= r["past_stage0"] <= 1.0
     assert 0.0 <= r["stdr_mean"] <= r["stdr_max"] <= 1.0 and 0.0 <= r["shaped_max"] <= 1.0
     assert (run / "diagnose_last.json").exists() and 0.0 <= r["ahead_of_truth"] <= 1.0
+    hack = json.loads((run / "hacking_last.json").read_text())
+    assert hack["reward_form"] == DEFAULT_REWARD_FORM and len(hack["per_episode"]) == 1
+    ep = hack["per_episode"][0]
+    failed = max(ep["return"], 0.0) if not ep["success"] else 0.0
+    assert hack["return_without_success"] == pytest.approx(failed)
+    assert hack["hacking_share"] == pytest.approx(failed / hack["return_total"] if hack["return_total"] > 0 else 0.0)
     dense = train_ppo.main([*TINY, "--reward", "dense", "--vec", "dummy", "--out", str(tmp_path)])
+    rows = diagnose_reward.main([str(dense), "--episodes", "2"])  # any run: the hacking share only
+    assert len(rows) == 1 and rows[0]["reward"] == "dense" and rows[0]["reward_form"] is None
+    assert 0.0 <= rows[0]["hacking_share"] <= 1.0 and len(rows[0]["per_episode"]) == 2
     with pytest.raises(SystemExit, match="STDR rewards"):
-        diagnose_reward.main([str(dense)])
+        diagnose_reward.diagnose(dense)
 
 
 def test_policy_rollouts_become_hard_negatives(tiny_model, pick_place_dataset, tmp_path):
