@@ -84,6 +84,30 @@ def test_reward_arithmetic(method):
     assert r1[1] == 1.0, "1.0 on success"
 
 
+@pytest.mark.parametrize("method", ["vip", "liv"])
+def test_reward_forms(method):
+    """potential: success + gamma Phi(s') - Phi(s) with Phi = the method's score (the primed reset frame's
+    for s_0); capped: LIV only, c * max(cos, 0)."""
+    model = GoalRewardModel(GoalRewardConfig(method=method, camera="corner", image_size=64, random_init=True))
+    model.goal.copy_(model.embed(FRAMES[:1])[0] * 0.5)
+    rng = np.random.default_rng(1)
+    f1 = np.clip(FRAMES.astype(int) + rng.integers(-40, 40, FRAMES.shape), 0, 255).astype(np.uint8)
+    v0, v1 = model.value(model.embed(FRAMES)), model.value(model.embed(f1))
+    pot = GoalReward(model, num_envs=2, form="potential", gamma=0.9)
+    pot.reset()
+    pot.prime([0, 1], FRAMES)
+    r = pot(f1, np.array([False, True]))
+    np.testing.assert_allclose(r, [0.9 * float(v1[0]) - float(v0[0]), 1.0 - float(v0[1])], rtol=1e-4, atol=1e-5)
+    if method == "vip":
+        with pytest.raises(ValueError, match="capped"):
+            GoalReward(model, num_envs=2, form="capped")
+    else:
+        capped = GoalReward(model, num_envs=2, form="capped", cap=0.5)
+        capped.reset()
+        r = capped(f1, np.array([False, True]))
+        assert r[0] == pytest.approx(0.5 * max(float(v1[0]), 0.0), abs=1e-6) and r[1] == 1.0
+
+
 def test_tcl_pulls_neighbours_together():
     rng = np.random.default_rng(0)
     t = np.linspace(0, 1, 60)[:, None]

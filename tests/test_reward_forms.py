@@ -220,3 +220,19 @@ def test_train_ppo_records_the_form_and_refuses_it_for_env_rewards(tiny_model, t
     with pytest.raises(ValueError, match="--reward-form"):
         train_ppo.main([*TINY, "--reward", "stdr", "--reward-form", "hinge", "--out", str(tmp_path / "e")])
     assert not (tmp_path / "e").exists(), "a bad form is refused before the run folder is made"
+
+
+def test_eval_reward_reports_stage_flips_with_and_without_hysteresis(tiny_model):
+    from recipes.eval_reward import evaluate
+    from stdr_models.online import STDRReward
+
+    model = STDRReward.from_pretrained(tiny_model[0], device="cpu").model
+    episodes = tiny_model[1]
+    report, scores = evaluate(model, episodes, "cpu")
+    flips = report["stage_flips"]
+    experts = [e for e in episodes if e.kind == "expert"]
+    for m in (1, 3):
+        want = np.mean([stage_flips(hysteresis_stages(scores[e.episode]["stage"], m)) for e in experts])
+        assert flips["expert"][f"m{m}"]["flips_per_episode"] == pytest.approx(want)
+    assert flips["expert_truth_flips_per_episode"] == pytest.approx(np.mean([stage_flips(e.truth_stage)
+                                                                             for e in experts]))

@@ -41,6 +41,11 @@ def test_reward_video_comparison(tiny_model, tmp_path):
             assert s["by_failure_kind"][kind]["auroc_voc"] == (1.0 if ahead > 0 else 0.0 if ahead < 0 else 0.5)
         assert np.isclose(s["auroc_voc"], np.mean([s["by_failure_kind"][k]["auroc_voc"] for k in ("truncated",
                                                                                                  "reversed")]))
+    flips = summary["STDR"]["stage_flips"]  # on the full clip, as paid with and without hysteresis
+    clip = flips["per_clip"]["close_05.mp4"]
+    assert 0 <= clip["m1"] < clip["frames"] and flips["m1"]["flips_per_episode"] == clip["m1"]
+    assert flips["m3"]["flips_per_episode"] == clip["m3"]
+    assert flips["m1"]["flips_per_frame"] == pytest.approx(clip["m1"] / (clip["frames"] - 1))
     assert (tmp_path / "out" / "reward_video.png").stat().st_size > 10_000
     saved = json.loads((tmp_path / "out" / "reward_video.json").read_text())
     assert np.isclose(saved["VIP"]["voc_success_mean"], summary["VIP"]["voc_success_mean"])
