@@ -1,12 +1,14 @@
 """Adversarial refinement of an STDR reward model against the policy it trains (issue 14, point 3).
 
     python -m recipes.refine_reward --task button-press-v3 --dataset data/metaworld/button-press-v3 \\
-        --reward-checkpoint ckpt/button-press-v3 --out runs/refine/button-press-v3 --rounds 3 --chunk-steps 8192
+        --reward-checkpoint ckpt/button-press-v3 --out runs/refine/button-press-v3 --rounds 3 --chunk-steps 8192 \\
+        --config cpu-small
     python -m recipes.refine_reward --out runs/refine/button-press-v3 --resume          # after an interruption
     python -m recipes.refine_reward --out runs/refine/button-press-v3 --resume --rounds 5   # more rounds
 
 Each round r: (1) a PPO chunk: the agent (one recipes.train_ppo run, `<out>/ppo`, resumed from round to
-round) trains `--chunk-steps` more env steps on reward model r; (2) its rollouts are recorded
+round) trains `--chunk-steps` more env steps on reward model r (PPO stops at whole rollouts: make it a
+multiple of n_envs x n_steps); (2) its rollouts are recorded
 (recipes.record_policy, initial configurations seed 30000 + 1000 r, disjoint from the evaluation's);
 (3) the failed rollouts that model r scores high, i.e. whose `--quantile` quantile of the per-frame
 reward (no success override) reaches `--score-threshold`, are kept as negatives: a failure that only
@@ -47,7 +49,7 @@ class Args:
     reward_form: str | None = None  # the PPO runs' reward form (None: train_ppo's default)
     rounds: int = 3
     chunk_steps: int = 8192  # PPO env steps per round
-    config: str | None = "cpu-small"  # train_ppo budget preset (n_envs, horizon, n_steps, eval_episodes)
+    config: str | None = None  # train_ppo budget preset, e.g. cpu-small (n_envs, horizon, n_steps, eval_episodes)
     ppo_flags: str = ""  # more train_ppo flags for the agent's run, one string: "--n-envs 2 --horizon 100"
     eval_every: int = 2048
     seed: int = 0

@@ -16,7 +16,7 @@ def test_refinement_rounds_resume_and_keep_their_artefacts(tiny_model, pick_plac
               "--score-threshold", "0.0", "--reward-steps", "5", "--no-consistency", "--window", "4",
               "--device", "cpu", "--cache-dir", str(tiny_model[3]), "--no-progress"]
     first = [*common, "--task", "pick-place-v3", "--dataset", str(pick_place_dataset), "--reward-checkpoint",
-             str(tiny_model[0]), "--rounds", "1", "--config", "cpu-small", "--ppo-flags",
+             str(tiny_model[0]), "--rounds", "1", "--ppo-flags",
              "--n-envs 2 --n-steps 64 --batch-size 64 --n-epochs 1 --eval-episodes 1 --horizon 20 --vec dummy"]
     refine_reward.main(first)
     state = json.loads((out / "refine.json").read_text())
