@@ -65,7 +65,8 @@ def _platform(env: str):
         from stdr_data.sources.metaworld import MetaWorldConfig
 
         return (convert.convert_metaworld,
-                lambda task, cam, size, horizon: MetaWorldConfig(task=task, cameras=(cam,), size=size, horizon=horizon),
+                lambda task, cam, size, horizon, profile="full": MetaWorldConfig(
+                    task=task, cameras=(cam,), size=size, horizon=horizon, render_profile=profile),
                 "corner")
     if env == "maniskill":
         from stdr_data.sources.maniskill import CAMERA, ManiSkillConfig
@@ -95,13 +96,16 @@ def main(argv=None) -> Path:
     run_args = load_args(args.run)
     convert, config_for, default_camera = _platform(run_args.env)
     camera, size = args.camera or default_camera, args.size or 128
+    profile = "full"  # the rollouts render as the reward model saw its data (refine_reward trains on them)
     if run_args.reward_checkpoint is not None and (Path(run_args.reward_checkpoint) / "config.json").exists():
         reward_cfg = json.loads((Path(run_args.reward_checkpoint) / "config.json").read_text())
         camera = args.camera or reward_cfg.get("camera", camera)
         size = args.size or run_args.render_size or reward_cfg.get("image_size", size)
+        profile = reward_cfg.get("render_profile", profile)
     if camera != default_camera and run_args.env != "metaworld":
         raise SystemExit(f"{args.run}: {run_args.env} records its {default_camera!r} camera, not {camera!r}")
-    config = config_for(run_args.task, camera, size, run_args.horizon)
+    config = (config_for(run_args.task, camera, size, run_args.horizon, profile) if run_args.env == "metaworld"
+              else config_for(run_args.task, camera, size, run_args.horizon))
     out = convert(config, args.out, episodes=0, negatives=0, seed=args.seed, overwrite=args.overwrite,
                   progress=args.progress, policy=load_policy(args.run, args.checkpoint, args.deterministic),
                   policy_episodes=args.episodes, policy_name=f"{args.run.resolve()}:{args.checkpoint}")
