@@ -45,16 +45,21 @@ def dataset_fingerprint(root: Path) -> str:
     for rel in ("meta/info.json",):
         h.update((root / rel).read_bytes())
     for sub in ("data", "videos", "meta/episodes"):
-        for f in sorted((root / sub).rglob("*")):
-            if f.is_file():
-                size = f.stat().st_size
-                h.update(f"{f.relative_to(root)}:{size}".encode())
-                with open(f, "rb") as fh:
-                    h.update(fh.read(65536))
-                    if size > 65536:
-                        fh.seek(-65536, os.SEEK_END)
-                        h.update(fh.read(65536))
+        _hash_files(h, root, root / sub)
     return h.hexdigest()[:16]
+
+
+def _hash_files(h, root: Path, folder: Path) -> None:
+    """Every file below `folder` into `h`: its path, size and first and last 64 KiB."""
+    for f in sorted(folder.rglob("*")):
+        if f.is_file():
+            size = f.stat().st_size
+            h.update(f"{f.relative_to(root)}:{size}".encode())
+            with open(f, "rb") as fh:
+                h.update(fh.read(65536))
+                if size > 65536:
+                    fh.seek(-65536, os.SEEK_END)
+                    h.update(fh.read(65536))
 
 
 def frames_fingerprint(root: Path, camera: str) -> str:
@@ -72,15 +77,7 @@ def frames_fingerprint(root: Path, camera: str) -> str:
         return dataset_fingerprint(root)
     h = hashlib.sha256(json.dumps([key, feature, info.get("fps"), info.get("video_path")], sort_keys=True,
                                   default=str).encode())
-    for f in sorted((root / "videos" / key).rglob("*")):
-        if f.is_file():
-            size = f.stat().st_size
-            h.update(f"{f.relative_to(root)}:{size}".encode())
-            with open(f, "rb") as fh:
-                h.update(fh.read(65536))
-                if size > 65536:
-                    fh.seek(-65536, os.SEEK_END)
-                    h.update(fh.read(65536))
+    _hash_files(h, root, root / "videos" / key)
     table = read_episode_table(root)
     cols = ["episode_index", "length", *(f"videos/{key}/{c}" for c in ("chunk_index", "file_index",
                                                                       "from_timestamp", "to_timestamp"))]
