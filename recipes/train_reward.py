@@ -113,7 +113,8 @@ def resolve_grasp_stage(root: Path, meta: dict, names: list[str], labels: str) -
     if not (has_feature(root, C.GRASP) or has_feature(root, C.TRUTH_GRASP)):
         print(f"grasp gate: off ({root} has no grasp labels: no '{C.GRASP}' or '{C.TRUTH_GRASP}' column)")
         return None
-    grasp_from = active.get("grasp_source", C.TRUTH_GRASP) if has_feature(root, C.GRASP) else C.TRUTH_GRASP
+    grasp_from = (active.get("grasp_source", C.TRUTH_GRASP) if has_feature(root, C.GRASP)
+                  and not (labels == "truth" and has_feature(root, C.TRUTH_GRASP)) else C.TRUTH_GRASP)
     print(f"grasp gate: on, stage {stage} ({names[stage]}, from {source}; grasp labels from {grasp_from})")
     return int(stage)
 

@@ -204,7 +204,10 @@ def load_episodes(root: Path, *, encoder: str, pretrained: bool, image_size: int
     if stage is not None and (bad := [e for e, lab in stage.items() if len(lab) and lab.max() >= k]):
         raise ValueError(f"{root}: labels {labels!r} of episode(s) {bad[:10]} go past its {k} stages")
     truth = named_labels(root, "truth") if has_feature(root, C.TRUTH_STAGE) else None
-    grasp_col = C.GRASP if has_feature(root, C.GRASP) else (C.TRUTH_GRASP if has_feature(root, C.TRUTH_GRASP) else None)
+    # grasp labels from the same source as the stage labels: truth labels take the simulator's contacts,
+    # annotations the annotation's `grasp` column (falling back to the other where only one exists)
+    order = (C.TRUTH_GRASP, C.GRASP) if choice is not None and choice.name == "truth" else (C.GRASP, C.TRUTH_GRASP)
+    grasp_col = next((c for c in order if has_feature(root, c)), None)
     cols = [c for c in (grasp_col, C.SUCCESS) if c and has_feature(root, c)]
     frames = frame_table(root, cols)
     out = []

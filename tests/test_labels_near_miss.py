@@ -290,3 +290,21 @@ def test_rank_pairs_span_the_segment():
     gaps = [int((late[i] == feats[0]).all(1).nonzero()[0]) - int((early[i] == feats[0]).all(1).nonzero()[0])
             for i in range(len(early))]
     assert min(gaps) > 0 and max(gaps) > 7  # i < j, and pairs further apart than a clip allows
+
+
+def test_grasp_labels_come_from_the_same_source_as_the_stage_labels(pick_copy):
+    """--labels truth trains the gate on the simulator's contacts, annotator labels on the annotation's
+    gripper-derived grasp (they differ on some frames, so loading the wrong one would show)."""
+    from stdr_models.features import load_episodes
+
+    assert cli_main(["annotate", str(pick_copy), "--annotator", "proprio"]) == 0
+    frames = frame_table(pick_copy, [C.GRASP, C.TRUTH_GRASP])
+    grasp = {int(e): np.stack(g[C.GRASP].to_numpy()).ravel().astype(bool) for e, g in frames.groupby("episode_index")}
+    contact = {int(e): np.stack(g[C.TRUTH_GRASP].to_numpy()).ravel().astype(bool)
+               for e, g in frames.groupby("episode_index")}
+    assert any((grasp[e] != contact[e]).any() for e in grasp)
+    kw = {"encoder": "efficientnet-lite0", "pretrained": True, "image_size": SIZE, "camera": "corner",
+          "progress": False}
+    for labels, expected in (("truth", contact), ("active", grasp)):
+        for e in load_episodes(pick_copy, labels=labels, **kw):
+            np.testing.assert_array_equal(e.grasp, expected[e.episode], err_msg=f"--labels {labels}")
