@@ -43,6 +43,16 @@ def button_copy(button_dataset, tmp_path) -> Path:
     return dst
 
 
+@pytest.fixture()
+def pick_copy(pick_place_dataset, tmp_path) -> Path:
+    """A private copy of the pick-place dataset that a test may annotate in place."""
+    import shutil
+
+    dst = tmp_path / "pp"
+    shutil.copytree(pick_place_dataset, dst)
+    return dst
+
+
 @pytest.fixture(scope="session")
 def tiny_model(pick_place_dataset, tmp_path_factory) -> tuple:
     """A tiny STDR checkpoint trained for a few steps on pick_place_dataset: (path, episodes, report, cache)."""

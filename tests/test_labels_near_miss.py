@@ -30,13 +30,6 @@ def _private_feature_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("STDR_CACHE_DIR", str(tmp_path / "stdr-cache"))
 
 
-@pytest.fixture()
-def pick_copy(pick_place_dataset, tmp_path) -> Path:
-    dst = tmp_path / "pp"
-    shutil.copytree(pick_place_dataset, dst)
-    return dst
-
-
 @pytest.fixture(scope="session")
 def pick_failures(tmp_path_factory) -> Path:
     """pick-place-v3: 2 experts + 1 random + 1 near miss of each of stop-early and drop (seed 5)."""
